@@ -1,0 +1,39 @@
+# One-command set-up: every target creates .venv when missing and installs what it needs.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP_RUN := $(VENV)/.stamp-run
+STAMP_ALL := $(VENV)/.stamp-all
+
+.PHONY: demo test lint bench clean
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+
+# Runtime + simulator: enough for the demo.
+$(STAMP_RUN): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[sim]'
+	touch $@
+
+# Everything the whole test suite needs (sim, train with CPU torch, dev tools).
+$(STAMP_ALL): pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[sim,train,dev,hw]'
+	touch $@ $(STAMP_RUN)
+
+demo: $(STAMP_RUN)
+	$(BIN)/freesn describe
+
+test: $(STAMP_ALL)
+	$(BIN)/python -m pytest
+
+lint: $(STAMP_ALL)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+	$(BIN)/mypy protocol freesn_agent freesn_coordinator freesn_sim
+
+bench: $(STAMP_ALL)
+	$(BIN)/python -m bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info

@@ -1,0 +1,1 @@
+"""Data shipped with the agent (sensor install table)."""

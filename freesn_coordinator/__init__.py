@@ -1,0 +1,1 @@
+"""freesn_coordinator."""

@@ -1,0 +1,38 @@
+"""The ``freesn`` command line: help lists what exists, bad arguments fail in one line."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def freesn(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "freesn_agent.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_help_lists_subcommands() -> None:
+    r = freesn("--help")
+    assert r.returncode == 0
+    assert "describe" in r.stdout
+
+
+def test_bad_argument_one_line_nonzero() -> None:
+    r = freesn("no-such-command")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "error" in r.stderr
+    r = freesn("describe", "--bogus")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_describe_json() -> None:
+    r = freesn("describe", "--json")
+    assert r.returncode == 0
+    d = json.loads(r.stdout)
+    assert d["grid"]["sites"] == 42 and d["grid"]["triangles"] == 80 and d["grid"]["edges"] == 120
+    assert abs(d["spec"]["strut_reach_m"] - 0.0985) < 1e-12
