@@ -152,3 +152,45 @@ if __name__ == "__main__":
     print("site,toward_site,offset_deg")
     for s, t, o in default_install_rows():
         print(f"{s},{t},{o:g}")
+
+
+def tangent_basis(p: F64) -> tuple[F64, F64]:
+    """Tangent basis ``(e_north, e_east)`` at unit vectors ``p`` ``(..., 3)`` (node frame).
+
+    ``e_north`` is the unit tangent towards +z (towards +x exactly at the poles, |p_z| > 1−1e-12),
+    ``e_east = e_north × p`` completes a right-handed ``(e_north, e_east, p)`` frame.  This is the
+    reference of every *heading* in the project: a heading ψ puts a vehicle's x axis at
+    ``cos ψ · e_north + sin ψ · e_east``.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    ref = np.where(
+        (np.abs(p[..., 2]) > 1.0 - 1e-12)[..., None],
+        np.array([1.0, 0.0, 0.0]),
+        np.array([0.0, 0.0, 1.0]),
+    )
+    n = _tangent_toward(p, ref)
+    e: F64 = np.cross(n, p)
+    return n, e
+
+
+def vehicle_matrix(p: F64, heading: F64) -> F64:
+    """``R_N_V`` ``(..., 3, 3)`` of a vehicle at unit vector ``p`` with ``heading`` (rad).
+
+    The vehicle frame V (Fig. 7) has z along the outward normal ``p``, x forward in the tangent
+    plane at the heading, y = z × x (towards the left wheel).  Columns are V's axes in N.
+    """
+    n, e = tangent_basis(p)
+    h = np.asarray(heading, dtype=np.float64)[..., None]
+    x = np.cos(h) * n + np.sin(h) * e
+    z = np.asarray(p, dtype=np.float64)
+    y = np.cross(z, x)
+    out: F64 = np.stack([x, y, z], axis=-1)
+    return out
+
+
+def heading_of(p: F64, x_axis: F64) -> F64:
+    """Heading (rad) of a vehicle x axis ``(..., 3)`` at unit vectors ``p``: inverse of
+    :func:`vehicle_matrix`."""
+    n, e = tangent_basis(p)
+    out: F64 = np.arctan2(np.sum(x_axis * e, axis=-1), np.sum(x_axis * n, axis=-1))
+    return out

@@ -70,3 +70,17 @@ def test_bad_install_table_is_refused(tmp_path: Path) -> None:
     p.write_text("site,toward_site,offset_deg\n0,12,0\n")
     with pytest.raises(ValueError, match="missing sites"):
         load_install_table(p)
+
+
+def test_vehicle_matrix_and_heading(rng: np.random.Generator) -> None:
+    from freesn_agent.frames import heading_of, vehicle_matrix
+    from tests.helpers import random_unit
+
+    p = random_unit(rng, 500)
+    p[0] = [0, 0, 1]
+    p[1] = [0, 0, -1]
+    h = rng.uniform(-np.pi, np.pi, 500)
+    r = vehicle_matrix(p, h)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    np.testing.assert_allclose(r[..., 2], p, atol=1e-15)
+    np.testing.assert_allclose(heading_of(p, r[..., 0]), h, atol=1e-12)

@@ -1,0 +1,1 @@
+"""Magnetic localizer: features, ONNX inference, post-processing, tracker (Sec. III-B)."""
