@@ -1,0 +1,480 @@
+"""Training of the GCN localizer (paper Sec. III-B, Eq. 6, Sec. VI-B).  Needs the ``train`` extra.
+
+This is the only module that imports torch; the agent runs the exported ONNX file
+(:mod:`.model`).
+
+Network (:class:`LocalizerNet`, seven weight layers, width 64 by default):
+
+1. per-triangle embedding ``Linear(14 → w)`` + ReLU
+2.–5. four graph-convolution layers over the 80-triangle graph, each
+   ``h ← ReLU([h, Â_e h, Â_v h] W + b) + h`` where ``Â_e`` is the symmetrically normalised
+   edge adjacency with self loops, ``D^{-1/2}(A_e + I)D^{-1/2}`` (Kipf & Welling), and ``Â_v``
+   the row-normalised *vertex* adjacency (triangles sharing a sensor).  Separate weights for the
+   self, edge and vertex terms keep the layer from blurring a triangle's own readings.
+6. ``Linear(w → w)`` + ReLU, 7. ``Linear(w → 4)``: per triangle C_k = sigmoid(·) and the SAC
+   μ_k = 1/3 + z − mean(z), which sums to 1 exactly (Eq. 1) and may go slightly negative so that a
+   triangle next to the one holding the centre can still point at it (see *labels*).
+
+Loss, Eq. 6: ``λ_coord Σ 1^mag ‖μ − μ̂‖² + Σ 1^mag (C − Ĉ)² + λ_nomag Σ 1^nomag (C − Ĉ)²``
+summed over triangles, averaged over the batch; ``λ_coord = 20`` (an SAC error of 0.016 ≈ 0.5°
+must still dominate a converged existence term), ``λ_nomag = 0.5`` (79 of 80 triangles are empty;
+as YOLO, of which Eq. 6 is the form, down-weights them).
+
+Labels: 1^mag is the triangle holding the array centre (``grid().locate``) **and** any triangle the
+centre lies within ``border_margin`` (2°) of, with μ̂ the SAC of the centre w.r.t. that triangle
+(Eq. 1, slightly negative outside).  This is a deviation from the paper's single-triangle label:
+without it a centre on a border gets C ≈ 0.5 in both triangles and is missed at the 0.9
+threshold; with it both fire and NMS (55°) keeps one.
+
+Dead sensors: each training sample has, with probability ``p_dead``, 1–3 sensors masked (half of
+them drawn from the 6 strongest sensors, the hard case), exactly as :func:`.features.features`
+masks them at run time (zero reading + alive flag 0).
+
+Optimiser: Adam, batch 128, learning rate ``lr`` decayed exponentially to ``lr·lr_final_ratio``
+over the run (the paper: "Adam, batch size 128, learning rate decay").
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+from numpy.typing import NDArray
+from torch import nn
+
+from ..grid import GRID_VERSION, grid
+from .datafile import LocalizerData
+from .features import N_FEATURES, N_SITES, N_TRIANGLES, Normalisation, _tensors
+from .model import FEATURE_LAYOUT, META_FORMAT, META_KEY, file_sha256, sidecar_path
+from .postprocess import DEFAULT_MIN_ANGLE, DEFAULT_THRESHOLD, decode
+
+OPSET = 17
+
+F64 = NDArray[np.float64]
+
+
+@dataclass
+class TrainConfig:
+    """Hyper-parameters (recorded in the model metadata)."""
+
+    epochs: int = 30
+    batch: int = 128
+    lr: float = 2e-3
+    lr_final_ratio: float = 0.02
+    width: int = 64
+    gcn_layers: int = 4
+    lambda_coord: float = 20.0
+    lambda_nomag: float = 0.5
+    border_margin_deg: float = 2.0
+    ignore_margin_deg: float = 6.0
+    p_dead: float = 0.3
+    existence_loss: str = "bce"  # "mse" = Eq. 6 literally; "bce" = cross-entropy (see docstring)
+    b0: float = 1.0e-3
+    val_fraction: float = 0.05
+    seed: int = 0
+    threads: int = 2
+
+
+# ---------------------------------------------------------------------------------- network
+
+
+def _adjacency() -> tuple[F64, F64]:
+    g = grid()
+    ae = g.edge_adjacency_matrix() + np.eye(N_TRIANGLES)
+    d = 1.0 / np.sqrt(ae.sum(1))
+    ae = d[:, None] * ae * d[None, :]
+    av = g.vertex_adjacency_matrix()
+    av = av / av.sum(1, keepdims=True)
+    return ae, av
+
+
+class GraphConv(nn.Module):
+    """``h ← ReLU([h, Â_e h, Â_v h] W + b) + h`` (residual)."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.lin = nn.Linear(3 * width, width)
+
+    def forward(self, h: torch.Tensor, ae: torch.Tensor, av: torch.Tensor) -> torch.Tensor:
+        z = torch.cat([h, torch.matmul(ae, h), torch.matmul(av, h)], dim=-1)
+        return torch.relu(self.lin(z)) + h
+
+
+class LocalizerNet(nn.Module):
+    """Features ``(B, 80, 14)`` → ``(B, 80, 4)`` = ``[C_k, μ_k1, μ_k2, μ_k3]``."""
+
+    def __init__(self, width: int = 64, gcn_layers: int = 4) -> None:
+        super().__init__()
+        ae, av = _adjacency()
+        self.ae: torch.Tensor
+        self.av: torch.Tensor
+        self.register_buffer("ae", torch.tensor(ae, dtype=torch.float32))
+        self.register_buffer("av", torch.tensor(av, dtype=torch.float32))
+        self.embed = nn.Linear(N_FEATURES, width)
+        self.gcn = nn.ModuleList([GraphConv(width) for _ in range(gcn_layers)])
+        self.mlp = nn.Linear(width, width)
+        self.head = nn.Linear(width, 4)
+
+    def logits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = torch.relu(self.embed(x))
+        for layer in self.gcn:
+            h = layer(h, self.ae, self.av)
+        o = self.head(torch.relu(self.mlp(h)))
+        z = o[..., 1:]
+        mu = z - z.mean(dim=-1, keepdim=True) + 1.0 / 3.0
+        return o[..., 0], mu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        c_logit, mu = self.logits(x)
+        return torch.cat([torch.sigmoid(c_logit)[..., None], mu], dim=-1)
+
+
+# ---------------------------------------------------------------------------------- data
+
+
+def make_labels(data: LocalizerData, margin_rad: float, ignore_rad: float) -> tuple[F64, F64, F64]:
+    """Labels of Eq. 6 for ``data``: existence Ĉ ``(M, 80)`` in {0, 1}, SAC μ̂ ``(M, 80, 3)``, and
+    a *coordinate* weight ``(M, 80)`` in {0, 1}.
+
+    Ĉ = 1 for the triangle holding a centre and those it lies within ``margin_rad`` of; in the
+    band from ``margin_rad`` to ``ignore_rad`` outside a triangle neither Ĉ = 0 nor Ĉ = 1 is
+    enforced (the returned Ĉ is −1 there: no existence loss), but μ̂ is still trained, so that a
+    triangle firing next to a border points at the right place and NMS can merge it.
+    """
+    g = grid()
+    m, a = data.p_n.shape[:2]
+    c = np.zeros((m, N_TRIANGLES))
+    mu = np.zeros((m, N_TRIANGLES, 3))
+    wc = np.zeros((m, N_TRIANGLES))
+    slots = np.arange(a)[None, :] < data.n_arrays[:, None]
+    si, ai = np.nonzero(slots)
+    p = data.p_n[si, ai]  # (n, 3)
+    if len(p) == 0:
+        return c, mu, wc
+    margins = np.einsum("nc,kec->nke", p, g.edge_normals).min(-1)  # (n, 80)
+    host = g.locate(p)
+    pos = margins >= -math.sin(margin_rad)
+    pos[np.arange(len(p)), host] = True
+    band = (margins >= -math.sin(ignore_rad)) & ~pos
+    n_idx, k_idx = np.nonzero(pos | band)
+    sac = g.cart_to_sac(p[n_idx], k_idx)
+    mu[si[n_idx], k_idx] = sac
+    wc[si[n_idx], k_idx] = 1.0
+    bn, bk = np.nonzero(band)
+    c[si[bn], bk] = -1.0
+    pn, pk = np.nonzero(pos)
+    c[si[pn], pk] = 1.0
+    return c, mu, wc
+
+
+def feature_scale(readings: NDArray[np.floating], b0: float) -> float:
+    """``scale`` making ``asinh(b/b0)`` unit-RMS over the finite training readings."""
+    r = np.asarray(readings, dtype=np.float64)
+    v = np.arcsinh(r[np.isfinite(r)] / b0)
+    return float(1.0 / max(np.sqrt(np.mean(v * v)), 1e-6))
+
+
+class _Featuriser(nn.Module):
+    """Torch twin of :func:`.features.features` (same matrix), with dead-sensor masking."""
+
+    def __init__(self, norm: Normalisation) -> None:
+        super().__init__()
+        w, tri, onehot = _tensors()
+        self.w: torch.Tensor
+        self.tri: torch.Tensor
+        self.onehot: torch.Tensor
+        self.register_buffer("w", torch.tensor(w, dtype=torch.float32))
+        self.register_buffer("tri", torch.tensor(tri, dtype=torch.long))
+        self.register_buffer("onehot", torch.tensor(onehot, dtype=torch.float32))
+        self.inv_b0 = 1.0 / norm.b0
+        self.scale = norm.scale
+
+    def forward(self, readings: torch.Tensor, alive: torch.Tensor) -> torch.Tensor:
+        b = readings.shape[0]
+        r = torch.where(alive[..., None], readings, torch.zeros_like(readings))
+        rot = (r.reshape(b, N_SITES * 3) @ self.w).reshape(b, N_TRIANGLES, 9)
+        f = torch.asinh(rot * self.inv_b0) * self.scale
+        al = alive[:, self.tri].to(torch.float32)
+        oh = self.onehot.expand(b, -1, -1)
+        return torch.cat([f, al, oh], dim=-1)
+
+
+def _dead_masks(
+    readings: torch.Tensor, finite: torch.Tensor, p_dead: float, gen: torch.Generator
+) -> torch.Tensor:
+    """Alive mask ``(B, 42)``: ``finite`` with 1–3 sensors dropped in a ``p_dead`` share."""
+    b = readings.shape[0]
+    alive = finite.clone()
+    hit = torch.rand(b, generator=gen) < p_dead
+    n_dead = torch.randint(1, 4, (b,), generator=gen)
+    mag = torch.nan_to_num(readings.norm(dim=-1), nan=0.0)  # (B, 42)
+    strong = mag.argsort(dim=1, descending=True)[:, :6]
+    for j in range(3):
+        use = hit & (n_dead > j)
+        pick_strong = torch.rand(b, generator=gen) < 0.5
+        s_idx = strong[torch.arange(b), torch.randint(0, 6, (b,), generator=gen)]
+        r_idx = torch.randint(0, N_SITES, (b,), generator=gen)
+        idx = torch.where(pick_strong, s_idx, r_idx)
+        rows = torch.nonzero(use).flatten()
+        alive[rows, idx[rows]] = False
+    return alive
+
+
+def _loss(
+    net: LocalizerNet,
+    x: torch.Tensor,
+    c_t: torch.Tensor,
+    mu_t: torch.Tensor,
+    w_coord: torch.Tensor,
+    cfg: TrainConfig,
+) -> torch.Tensor:
+    """Eq. 6 with 1^mag = (Ĉ = 1), 1^nomag = (Ĉ = 0); the border band (Ĉ = −1) gets only the
+    coordinate term (``w_coord``)."""
+    c_logit, mu = net.logits(x)
+    c = torch.sigmoid(c_logit)
+    mag = (c_t > 0.5).to(c.dtype)
+    nomag = (c_t == 0.0).to(c.dtype)
+    coord = (w_coord * ((mu - mu_t) ** 2).sum(-1)).sum(-1)
+    if cfg.existence_loss == "mse":
+        obj = (mag * (c - 1.0) ** 2).sum(-1)
+        noobj = (nomag * c**2).sum(-1)
+    else:
+        obj = (mag * nn.functional.softplus(-c_logit)).sum(-1)  # −log C
+        noobj = (nomag * nn.functional.softplus(c_logit)).sum(-1)  # −log(1 − C)
+    return (cfg.lambda_coord * coord + obj + cfg.lambda_nomag * noobj).mean()  # Eq. 6
+
+
+# ---------------------------------------------------------------------------------- metrics
+
+
+def evaluate_outputs(
+    out: NDArray[np.floating],
+    data: LocalizerData,
+    threshold: float = DEFAULT_THRESHOLD,
+    min_angle: float = DEFAULT_MIN_ANGLE,
+    match_deg: float = 10.0,
+) -> dict[str, Any]:
+    """Metrics of network outputs ``(M, 80, 4)`` against ``data``'s ground truth.
+
+    Detections are matched to true arrays one-to-one (Hungarian on central angle) within
+    ``match_deg``; errors are the central angles of the matched pairs.  Returns rms/p95/max
+    (deg), precision, recall, f1 and counts.
+    """
+    dets = [decode(o, threshold, min_angle) for o in out]
+    return match_metrics([d.p_n for d in dets], data, match_deg)
+
+
+def match_metrics(det_p: list[F64], data: LocalizerData, match_deg: float = 10.0) -> dict[str, Any]:
+    """One-to-one matching of detections ``det_p[i]`` ``(n_i, 3)`` to the true arrays."""
+    from scipy.optimize import linear_sum_assignment
+
+    errs: list[float] = []
+    tp = fp = fn = 0
+    lim = math.radians(match_deg)
+    for i, p in enumerate(det_p):
+        t = data.p_n[i, : int(data.n_arrays[i])]
+        if len(p) == 0 or len(t) == 0:
+            fp += len(p)
+            fn += len(t)
+            continue
+        ang = np.arccos(np.clip(p @ t.T, -1.0, 1.0))
+        r, c = linear_sum_assignment(ang)
+        ok = ang[r, c] <= lim
+        tp += int(ok.sum())
+        fp += len(p) - int(ok.sum())
+        fn += len(t) - int(ok.sum())
+        errs += list(np.degrees(ang[r, c][ok]))
+    e = np.array(errs)
+    prec = tp / (tp + fp) if tp + fp else 1.0
+    rec = tp / (tp + fn) if tp + fn else 1.0
+    f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+    return {
+        "rms_deg": float(np.sqrt(np.mean(e**2))) if e.size else float("nan"),
+        "p95_deg": float(np.percentile(e, 95)) if e.size else float("nan"),
+        "max_deg": float(e.max()) if e.size else float("nan"),
+        "precision": prec,
+        "recall": rec,
+        "f1": f1,
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "frames": len(det_p),
+    }
+
+
+# ---------------------------------------------------------------------------------- training
+
+
+@dataclass
+class TrainResult:
+    net: LocalizerNet
+    norm: Normalisation
+    config: TrainConfig
+    history: list[dict[str, float]] = field(default_factory=list)
+    val_metrics: dict[str, Any] = field(default_factory=dict)
+    train_seconds: float = 0.0
+    n_train: int = 0
+    n_val: int = 0
+
+
+def _predict(
+    net: LocalizerNet, feat: _Featuriser, readings: torch.Tensor, alive: torch.Tensor
+) -> NDArray[np.float32]:
+    net.eval()
+    outs = []
+    with torch.no_grad():
+        for i in range(0, len(readings), 1024):
+            outs.append(net(feat(readings[i : i + 1024], alive[i : i + 1024])).numpy())
+    net.train()
+    return np.concatenate(outs)
+
+
+def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult:
+    """Train on ``data`` (shuffled, ``val_fraction`` held out); deterministic for a seed."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    m = len(data)
+    perm = rng.permutation(m)
+    n_val = max(1, round(cfg.val_fraction * m)) if m > 1 else 0
+    val_idx, tr_idx = np.sort(perm[:n_val]), perm[n_val:]
+    tr, va = data.subset(tr_idx), data.subset(val_idx)
+
+    norm = Normalisation(b0=cfg.b0, scale=feature_scale(tr.readings, cfg.b0))
+    feat = _Featuriser(norm)
+    c_np, mu_np, wc_np = make_labels(
+        tr, math.radians(cfg.border_margin_deg), math.radians(cfg.ignore_margin_deg)
+    )
+    r_all = torch.tensor(np.nan_to_num(tr.readings.astype(np.float32), nan=0.0))
+    fin_np = np.all(np.isfinite(tr.readings), axis=-1)
+    if tr.dead is not None:
+        fin_np &= ~tr.dead
+    fin_all = torch.tensor(fin_np)
+    c_all = torch.tensor(c_np, dtype=torch.float32)
+    mu_all = torch.tensor(mu_np, dtype=torch.float32)
+    wc_all = torch.tensor(wc_np, dtype=torch.float32)
+
+    net = LocalizerNet(cfg.width, cfg.gcn_layers)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    n_tr = len(tr)
+    steps_per_epoch = max(1, math.ceil(n_tr / cfg.batch))
+    total = steps_per_epoch * cfg.epochs
+    gamma = cfg.lr_final_ratio ** (1.0 / max(1, total))
+    sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
+    history: list[dict[str, float]] = []
+    t0 = time.perf_counter()
+    for ep in range(cfg.epochs):
+        order = torch.randperm(n_tr, generator=gen)
+        tot = 0.0
+        for s in range(steps_per_epoch):
+            idx = order[s * cfg.batch : (s + 1) * cfg.batch]
+            r = r_all[idx]
+            alive = _dead_masks(r, fin_all[idx], cfg.p_dead, gen)
+            x = feat(r, alive)
+            loss = _loss(net, x, c_all[idx], mu_all[idx], wc_all[idx], cfg)
+            opt.zero_grad()
+            loss.backward()  # type: ignore[no-untyped-call]
+            opt.step()
+            sched.step()
+            tot += float(loss.detach()) * len(idx)
+        rec: dict[str, float] = {"epoch": ep + 1, "loss": tot / n_tr}
+        history.append(rec)
+        if log is not None and (ep + 1 == cfg.epochs or (ep + 1) % max(1, cfg.epochs // 10) == 0):
+            if n_val:
+                vm = _val(net, feat, va)
+                rec.update({"val_rms_deg": vm["rms_deg"], "val_f1": vm["f1"]})
+            rec["elapsed_s"] = round(time.perf_counter() - t0, 1)
+            log(json.dumps(rec))
+    res = TrainResult(net, norm, cfg, history, train_seconds=time.perf_counter() - t0)
+    res.n_train, res.n_val = n_tr, n_val
+    if n_val:
+        res.val_metrics = _val(net, feat, va)
+    return res
+
+
+def _val(net: LocalizerNet, feat: _Featuriser, va: LocalizerData) -> dict[str, Any]:
+    r = torch.tensor(np.nan_to_num(va.readings.astype(np.float32), nan=0.0))
+    fin = np.all(np.isfinite(va.readings), axis=-1)
+    if va.dead is not None:
+        fin &= ~va.dead
+    return evaluate_outputs(_predict(net, feat, r, torch.tensor(fin)), va)
+
+
+# ---------------------------------------------------------------------------------- export
+
+
+def export_onnx(res: TrainResult, path: str | Path, extra_meta: dict[str, Any]) -> dict[str, Any]:
+    """Write ``path`` (ONNX, opset :data:`OPSET`, dynamic batch) and its sidecar JSON.
+
+    Metadata (JSON under ``metadata_props[META_KEY]``): format, grid digest/version, feature
+    layout, normalisation, architecture, training config, ``extra_meta`` (dataset description,
+    metrics …), the sha256 of the weights.  The sidecar adds ``onnx_sha256`` of the file.
+    Returns the sidecar dict.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    net = res.net.eval()
+    x = torch.zeros(1, N_TRIANGLES, N_FEATURES)
+    tmp = path.with_suffix(".tmp.onnx")
+    torch.onnx.export(
+        net,
+        (x,),
+        str(tmp),
+        input_names=["features"],
+        output_names=["out"],
+        dynamic_axes={"features": {0: "batch"}, "out": {0: "batch"}},
+        opset_version=OPSET,
+        dynamo=False,
+    )
+    model = onnx.load(str(tmp))
+    tmp.unlink()
+    wh = hashlib.sha256()
+    for init in sorted(model.graph.initializer, key=lambda t: t.name):
+        wh.update(init.name.encode())
+        wh.update(init.raw_data)
+    meta: dict[str, Any] = {
+        "format": META_FORMAT,
+        "grid_digest": grid().digest(),
+        "grid_version": GRID_VERSION,
+        "feature_layout": FEATURE_LAYOUT,
+        "n_features": N_FEATURES,
+        "normalisation": res.norm.to_dict(),
+        "output": "(B, 80, 4): [C_k sigmoid, mu_k1, mu_k2, mu_k3 (sum 1)]",
+        "opset": OPSET,
+        "architecture": {
+            "kind": "gcn-edge+vertex-adjacency",
+            "width": res.config.width,
+            "gcn_layers": res.config.gcn_layers,
+            "weight_layers": res.config.gcn_layers + 3,
+            "parameters": int(sum(p.numel() for p in net.parameters())),
+        },
+        "train_config": asdict(res.config),
+        "seed": res.config.seed,
+        "train_samples": res.n_train,
+        "val_samples": res.n_val,
+        "train_seconds": round(res.train_seconds, 1),
+        "val_metrics": res.val_metrics,
+        "torch": torch.__version__,
+        "weights_sha256": wh.hexdigest(),
+        **extra_meta,
+    }
+    del model.metadata_props[:]
+    entry = model.metadata_props.add()
+    entry.key, entry.value = META_KEY, json.dumps(meta, sort_keys=True)
+    model.producer_name = "freesn train localizer"
+    onnx.checker.check_model(model)
+    onnx.save(model, str(path))
+    side = dict(meta)
+    side["onnx_sha256"] = file_sha256(path)
+    side["onnx_bytes"] = path.stat().st_size
+    sidecar_path(path).write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
+    return side

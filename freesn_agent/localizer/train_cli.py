@@ -1,0 +1,139 @@
+"""``freesn train localizer``: simulate (or load) data, train the GCN, validate, export ONNX.
+
+    freesn train localizer --samples 40000 --epochs 30 --seed 0 --out models/localizer.onnx
+    freesn train localizer --data recorded.npz --epochs 300 --out my_localizer.onnx
+
+Defaults reproduce the shipped ``models/localizer.onnx`` (its metadata records the command).
+Simulated training data are single-array samples (as the paper, Sec. III-B) from the training
+struts ``TRAIN_STRUTS`` of variation population ``seed``; the evaluation
+(``freesn eval localizer``) uses other strut ids and another population.  torch is imported only
+when this command runs (the ``train`` extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+
+HELP = "train the magnetic localizer (GCN, Sec. III-B) and export it as ONNX"
+
+#: strut ids whose manufacturing variation the shipped model is trained on
+TRAIN_STRUTS = tuple(range(24))
+DEFAULT_SAMPLES = 40_000
+DEFAULT_EPOCHS = 30
+DEFAULT_SEED = 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("target", choices=["localizer"], help="what to train")
+    p.add_argument("--samples", type=int, default=DEFAULT_SAMPLES, help="simulated samples")
+    p.add_argument("--epochs", type=int, default=DEFAULT_EPOCHS)
+    p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="data, init and shuffle seed")
+    p.add_argument("--out", default="models/localizer.onnx", help="ONNX file to write")
+    p.add_argument("--data", default=None, help="train on this data file (.npz) instead")
+    p.add_argument("--width", type=int, default=64, help="hidden width")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument(
+        "--multi-share",
+        type=float,
+        default=0.0,
+        help="share of simulated samples with 2-5 arrays (0 = single-array, as the paper)",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+
+
+def simulate(samples: int, seed: int, multi_share: float = 0.0) -> Any:
+    """Training data from the simulator: ``samples`` frames, strut ids :data:`TRAIN_STRUTS`."""
+    import numpy as np
+
+    from freesn_sim.dataset import generate
+
+    from .datafile import LocalizerData
+
+    n_multi = round(samples * multi_share)
+    parts = [generate(samples - n_multi, n_arrays=1, strut_ids=TRAIN_STRUTS, seed=seed)]
+    if n_multi:
+        for j, k in enumerate((2, 3, 5)):
+            n = n_multi // 3 + (1 if j < n_multi % 3 else 0)
+            if n:
+                parts.append(generate(n, n_arrays=k, strut_ids=TRAIN_STRUTS, seed=seed + 1 + j))
+    if len(parts) == 1:
+        return parts[0]
+    a = max(p.max_arrays for p in parts)
+
+    def pad(x: Any, fill: Any) -> Any:
+        if x.shape[1] == a:
+            return x
+        shape = (x.shape[0], a - x.shape[1], *x.shape[2:])
+        return np.concatenate([x, np.full(shape, fill, dtype=x.dtype)], axis=1)
+
+    return LocalizerData(
+        readings=np.concatenate([p.readings for p in parts]),
+        p_n=np.concatenate([pad(p.p_n, np.nan) for p in parts]),
+        n_arrays=np.concatenate([p.n_arrays for p in parts]),
+        triangle=np.concatenate([pad(p.triangle, -1) for p in parts]),
+        sac=np.concatenate([pad(p.sac, np.nan) for p in parts]),
+        meta={"parts": [p.meta for p in parts]},
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.samples < 10:
+        raise ConfigError(f"--samples must be >= 10, got {args.samples}")
+    if args.epochs < 1:
+        raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")
+    if not 0.0 <= args.multi_share <= 1.0:
+        raise ConfigError(f"--multi-share must lie in [0, 1], got {args.multi_share}")
+    from . import datafile
+    from .train import TrainConfig, export_onnx, train
+
+    def log(msg: str) -> None:
+        if not args.quiet:
+            print(msg, file=sys.stderr, flush=True)
+
+    t0 = time.perf_counter()
+    if args.data is not None:
+        data = datafile.load(args.data)
+        dataset: dict[str, Any] = {
+            "source": "file",
+            "path": str(args.data),
+            "samples": len(data),
+            "file_meta": data.meta,
+        }
+    else:
+        data = simulate(args.samples, args.seed, args.multi_share)
+        dataset = {
+            "source": "freesn_sim.dataset.generate",
+            "samples": len(data),
+            "arrays": "1" if args.multi_share == 0 else f"1 + {args.multi_share:.0%} with 2/3/5",
+            "strut_ids": [TRAIN_STRUTS[0], TRAIN_STRUTS[-1]],
+            "seed": args.seed,
+            "generator_meta": data.meta,
+        }
+    gen_s = time.perf_counter() - t0
+    log(f"data: {len(data)} samples in {gen_s:.1f} s")
+    cfg = TrainConfig(epochs=args.epochs, seed=args.seed, width=args.width, threads=args.threads)
+    res = train(data, cfg, log=log)
+    cmd = (
+        f"freesn train localizer --samples {args.samples} --epochs {args.epochs} "
+        f"--seed {args.seed} --width {args.width} --multi-share {args.multi_share}"
+        + (f" --data {args.data}" if args.data else "")
+    )
+    side = export_onnx(
+        res, args.out, {"dataset": dataset, "command": cmd, "data_seconds": round(gen_s, 1)}
+    )
+    out = {
+        "out": str(Path(args.out)),
+        "onnx_bytes": side["onnx_bytes"],
+        "onnx_sha256": side["onnx_sha256"],
+        "train_seconds": side["train_seconds"],
+        "val_metrics": side["val_metrics"],
+    }
+    print(json.dumps(out, indent=2))
+    return 0
