@@ -95,6 +95,9 @@ class BitFrameFormat:
         return cls(bit_rate=spec.bit_rate, lifter_speed=spec.lifter_speed, **kw)  # type: ignore[arg-type]
 
 
+DEFAULT_FORMAT = BitFrameFormat()
+
+
 def encode_frame(strut_id: int, side: Side, fmt: BitFrameFormat = BitFrameFormat()) -> list[int]:
     """Bits of the identification frame for ``strut_id``'s ``side`` connector."""
     if not 0 <= strut_id < (1 << fmt.id_bits):

@@ -1,0 +1,279 @@
+"""Node module logic (sans-IO): magnetometers and IMU in, protocol messages out.
+
+Pipeline (paper Fig. 6 and Sec. IV-B1):
+
+* magnetometer frame (42, 3) T → :class:`~freesn_agent.localizer.model.Localizer` (GCN, ≥ 20 Hz)
+  → :class:`~freesn_agent.localizer.tracker.Tracker` → one
+  :class:`~freesn_agent.identify.BitDecoder` per unidentified track, fed with the field
+  magnitude of the sensor nearest to the tracked array (Sec. III-C);
+* IMU sample → :class:`~freesn_agent.filters.node.NodeFilter` (≥ 100 Hz) → ``q_h_n``;
+* every localizer frame a :class:`protocol.messages.NodeReport` goes to the coordinator and to
+  every strut identified on this node (the strut filter needs ``q_h_n``, the node gyro and
+  ``p_n``, Eq. 8-15); a Heartbeat every ``heartbeat_interval`` s.
+
+Decoders run on every track without an identity, so struts answering an identification broadcast
+on different nodes are decoded in parallel; an ``IdentifyRequest`` for a track (re)starts its
+decoder; ``AssignTrack`` (the coordinator's pose search, Fig. 6 first branch) sets an identity
+without decoding.  Identities are kept per track and reported, which lets a restarted coordinator
+recover the topology from reports alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol import messages as pm
+
+from .filters.node import NodeFilter, tilt_quat
+from .grid import grid
+from .identify import DEFAULT_FORMAT, BitDecoder, BitFrameFormat
+from .ids import Side
+from .localizer.tracker import Tracker
+
+F64 = NDArray[np.float64]
+Out = tuple[pm.ModuleId, pm.Message]
+
+
+@dataclass
+class TrackState:
+    track_id: int
+    p_n: F64
+    score: float
+    strut_id: int | None = None
+    side: Side | None = None
+    source: pm.IdSource = pm.IdSource.NONE
+    decoder: BitDecoder | None = None
+    sensor: int = -1
+
+
+@dataclass
+class NodeHealth:
+    errors: int = 0
+    faults: int = 0
+    bad_sensors: int = 0
+    localizer_hz: float = 0.0
+    filter_hz: float = 0.0
+    details: list[str] = field(default_factory=list)
+
+    def fault(self, bit: pm.Fault, detail: str) -> None:
+        self.faults |= int(bit)
+        self.errors += 1
+        self.details = [*self.details[-4:], detail[:90]]
+
+
+class NodeCore:
+    """One node's logic.  ``localizer`` is anything with ``locate(readings, dead_mask)`` returning
+    :class:`~freesn_agent.localizer.postprocess.Detections` (the shipped ONNX Localizer)."""
+
+    def __init__(
+        self,
+        node_id: int,
+        localizer: Any,
+        fmt: BitFrameFormat = DEFAULT_FORMAT,
+        heartbeat_interval: float = 0.5,
+        coordinator: pm.ModuleId | None = None,
+        decode_unknown: bool = True,
+    ) -> None:
+        self.me = pm.ModuleId.node(node_id)
+        self.node_id = node_id
+        self.coordinator = coordinator or pm.ModuleId.coordinator()
+        self.localizer = localizer
+        self.tracker = Tracker()
+        self.filter = NodeFilter()
+        self.fmt = fmt
+        self.decode_unknown = decode_unknown
+        self.heartbeat_interval = heartbeat_interval
+        self.tracks: dict[int, TrackState] = {}
+        self.health = NodeHealth()
+        self.sites = grid().sites
+        self.q_h_n: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+        self.omega_n: F64 = np.zeros(3)
+        self._last_imu: float | None = None
+        self._last_hb = -math.inf
+        self._t0: float | None = None
+        self._loc_n = 0
+        self._imu_n = 0
+        self._rate_t = 0.0
+        self.outbox: list[Out] = []
+        self.decoded: list[tuple[float, int, int, Side]] = []  # (t, track, strut, side)
+
+    # ------------------------------------------------------------------ inputs
+    def start(self, now: float) -> None:
+        self._t0 = now
+        self._rate_t = now
+        caps = pm.Capability.LOCALIZER | pm.Capability.DECODER
+        self.outbox.append(
+            (self.coordinator, pm.Hello("freesn-node/0.1", self.heartbeat_interval, int(caps)))
+        )
+
+    def on_imu(self, now: float, accel: F64, gyro: F64) -> None:
+        """Node filter step (Sec. IV-B1): Madgwick IMU with the vertical rate zeroed."""
+        if self.filter.q is None:
+            self.filter.reset(tilt_quat(float(accel[0]), float(accel[1]), float(accel[2])))
+        dt = 0.01 if self._last_imu is None else now - self._last_imu
+        self._last_imu = now
+        if dt <= 0.0:
+            return
+        est = self.filter.update(gyro.tolist(), accel.tolist(), dt)
+        self.q_h_n = est.q_h_n
+        self.omega_n = gyro
+        self._imu_n += 1
+
+    def on_imu_error(self, exc: Exception) -> None:
+        self.health.fault(pm.Fault.IMU, f"imu: {exc}")
+
+    def on_magnetometer_error(self, exc: Exception) -> None:
+        self.health.fault(pm.Fault.BUS, f"magnetometer: {exc}")
+
+    def on_magnetometers(self, now: float, b_m: F64) -> None:
+        """One 42-sensor frame (T, sensor frames; NaN rows = failed sensors)."""
+        dead = np.asarray(~np.isfinite(b_m).all(axis=1), dtype=bool)
+        self.health.bad_sensors = int(dead.sum())
+        if dead.any():
+            self.health.faults |= int(pm.Fault.SENSOR)
+        readings = np.where(dead[:, None], 0.0, b_m)
+        try:
+            det = self.localizer.locate(readings, dead)
+        except Exception as exc:  # the model must never take the agent down
+            self.health.fault(pm.Fault.LOCALIZER, f"localizer: {exc}")
+            return
+        self._loc_n += 1
+        events = self.tracker.update(now, det)
+        for ev in events:
+            if ev.kind == "vanish":
+                self.tracks.pop(ev.track_id, None)
+            elif ev.kind == "appear":
+                self.tracks[ev.track_id] = TrackState(ev.track_id, ev.p_n, ev.score)
+        live = {t.track_id: t for t in self.tracker.tracks}
+        mags = np.linalg.norm(readings, axis=1)
+        for tid, ts in list(self.tracks.items()):
+            tr = live.get(tid)
+            if tr is None:
+                continue
+            ts.p_n, ts.score = tr.p_n, tr.score
+            if ts.decoder is None and ts.strut_id is None and self.decode_unknown:
+                ts.decoder = BitDecoder(self.fmt)
+            if ts.decoder is not None:
+                self._feed(now, ts, mags)
+        self._report(now)
+
+    def _feed(self, now: float, ts: TrackState, mags: F64) -> None:
+        """Nearest sensor to the tracked array (Sec. III-C), its |B| into the track's decoder."""
+        k = int(np.argmax(self.sites @ ts.p_n))
+        assert ts.decoder is not None
+        if k != ts.sensor:
+            ts.sensor = k
+            ts.decoder.reset()
+        if self.health.bad_sensors and not math.isfinite(mags[k]):
+            return
+        got = ts.decoder.feed(now, float(mags[k]))
+        if got is None:
+            return
+        ts.strut_id, ts.side, ts.source = got.strut_id, got.side, pm.IdSource.DECODED
+        ts.decoder = None
+        self.decoded.append((now, ts.track_id, got.strut_id, got.side))
+
+    def on_message(self, now: float, src: pm.ModuleId, msg: pm.Message) -> pm.CommandAck | None:
+        """Handle a message; for commands returns the ack to send back."""
+        if isinstance(msg, pm.IdentifyRequest):
+            ts = self.tracks.get(msg.track_id)
+            if ts is not None and ts.source is not pm.IdSource.DECODED and ts.decoder is None:
+                ts.decoder = BitDecoder(self.fmt)
+                ts.sensor = -1
+            return None
+        if isinstance(msg, pm.AssignTrack):
+            ts = self.tracks.get(msg.track_id)
+            if ts is None:
+                return pm.CommandAck(msg.command_id or 1, pm.AckStatus.REJECTED, "no such track")
+            if msg.strut_id is None:
+                ts.strut_id, ts.side, ts.source = None, None, pm.IdSource.NONE
+            elif ts.source is not pm.IdSource.DECODED or ts.strut_id != msg.strut_id:
+                ts.strut_id, ts.side, ts.source = msg.strut_id, msg.side, pm.IdSource.ASSIGNED
+                ts.decoder = None
+            return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.Hello) and not msg.reply:
+            self.outbox.append(
+                (
+                    src,
+                    pm.Hello(
+                        "freesn-node/0.1",
+                        self.heartbeat_interval,
+                        int(pm.Capability.LOCALIZER | pm.Capability.DECODER),
+                        reply=True,
+                    ),
+                )
+            )
+            return None
+        if isinstance(msg, pm.Command):
+            return pm.CommandAck(msg.command_id or 1, pm.AckStatus.UNSUPPORTED)
+        return None
+
+    # ------------------------------------------------------------------ outputs
+    def report(self, now: float) -> pm.NodeReport:
+        tracks = []
+        for ts in sorted(self.tracks.values(), key=lambda t: -t.score)[: pm.MAX_TRACKS]:
+            p = ts.p_n / np.linalg.norm(ts.p_n)
+            tracks.append(
+                pm.Track(
+                    ts.track_id,
+                    (float(p[0]), float(p[1]), float(p[2])),
+                    float(min(max(ts.score, 0.0), 1.0)),
+                    ts.strut_id,
+                    ts.side,
+                    ts.source,
+                    ts.decoder is not None,
+                )
+            )
+        ok = 0
+        return pm.NodeReport(
+            stamp_ns=int(now * 1e9),
+            q_h_n=self.q_h_n,
+            omega_n=(float(self.omega_n[0]), float(self.omega_n[1]), float(self.omega_n[2])),
+            sensor_ok=ok if self.health.bad_sensors else (1 << 42) - 1,
+            tracks=tuple(tracks),
+        )
+
+    def _report(self, now: float) -> None:
+        rep = self.report(now)
+        self.outbox.append((self.coordinator, rep))
+        for sid in {t.strut_id for t in rep.tracks if t.strut_id is not None}:
+            self.outbox.append((pm.ModuleId.strut(sid), rep))
+
+    def tick(self, now: float) -> None:
+        """Periodic duties (heartbeat, rates); call at ≥ 10 Hz."""
+        if now - self._last_hb >= self.heartbeat_interval:
+            self._last_hb = now
+            dt = max(now - self._rate_t, 1e-9)
+            if dt >= 1.0:
+                self.health.localizer_hz = self._loc_n / dt
+                self.health.filter_hz = self._imu_n / dt
+                self._loc_n = self._imu_n = 0
+                self._rate_t = now
+            h = self.health
+            status = pm.HealthStatus.DEGRADED if h.faults else pm.HealthStatus.OK
+            self.outbox.append(
+                (
+                    self.coordinator,
+                    pm.Heartbeat(
+                        uptime_s=max(0.0, now - (self._t0 if self._t0 is not None else now)),
+                        health=pm.Health(
+                            status,
+                            h.faults,
+                            h.localizer_hz,
+                            None,
+                            min(h.errors, 2**32 - 1),
+                            "; ".join(h.details)[-96:],
+                        ),
+                    ),
+                )
+            )
+            h.faults = 0
+
+    def drain(self) -> list[Out]:
+        out, self.outbox = self.outbox, []
+        return out

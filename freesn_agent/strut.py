@@ -1,0 +1,339 @@
+"""Strut module logic (sans-IO): IMU, encoders and node reports in; lifter/wheel commands and
+protocol messages out.
+
+* identification (Sec. III-C, Fig. 6): an :class:`protocol.messages.IdentifyRequest` carries the
+  estimated strut axis ``z_est_h`` for the LOWER side (``-z_est_h`` for the UPPER side).  The
+  strut compares the *tilt* of its own z axis — the only part it can observe alone, from its
+  accelerometer — with the broadcast for every side allowed and not yet attached, and on a match
+  sends its bit frame on that side (:class:`~freesn_agent.identify.BitEncoder` → lifter height
+  schedule) and tells the coordinator (``BitStreamStart``).  ``BitStreamStop`` / ``AttachSide``
+  end it.
+* strut orientation filter (Sec. IV-B2, Eq. 8-15) referenced to the lower attached node, fed with
+  that node's ``q_h_n``, gyro and ``p_n`` from its ``NodeReport``; the yaw-difference filter
+  (Sec. IV-B3, Eq. 16-19) when both sides are attached.
+* commands: ``MagnetHeight``, ``WheelDrive``, ``AttachSide``, ``StopAll`` (acked by the caller).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from protocol import messages as pm
+
+from .filters.common import Status
+from .filters.strut import StrutFilter, z_meas_h
+from .filters.yaw import YawFilter, yaw_rate_input
+from .identify import DEFAULT_FORMAT, BitEncoder, BitFrameFormat
+from .ids import Side
+from .spec import SPEC, ModuleSpec
+
+F64 = NDArray[np.float64]
+Out = tuple[pm.ModuleId, pm.Message]
+
+
+@dataclass
+class SideState:
+    node: pm.ModuleId | None = None
+    track_id: int | None = None
+    encoder: BitEncoder | None = None
+    request_id: int = 0
+    height_cmd: float = 0.0
+    wheel_cmd: tuple[float, float] = (0.0, 0.0)
+    wheel_until: float = -math.inf
+    # latest report of the node this side sits on: (t, q_h_n, omega_n, p_n)
+    node_q: tuple[float, float, float, float] | None = None
+    node_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    p_n: tuple[float, float, float] | None = None
+    p_t: float = -math.inf
+
+
+@dataclass
+class StrutHealth:
+    errors: int = 0
+    faults: int = 0
+    details: list[str] = field(default_factory=list)
+
+    def fault(self, bit: pm.Fault, detail: str) -> None:
+        self.faults |= int(bit)
+        self.errors += 1
+        self.details = [*self.details[-4:], detail[:90]]
+
+
+class StrutCore:
+    def __init__(
+        self,
+        strut_id: int,
+        fmt: BitFrameFormat = DEFAULT_FORMAT,
+        spec: ModuleSpec = SPEC,
+        heartbeat_interval: float = 0.5,
+        report_interval: float = 0.05,
+        rest_height: float = 0.0,
+        repeats: int = 2,
+        coordinator: pm.ModuleId | None = None,
+    ) -> None:
+        self.strut_id = strut_id
+        self.me = pm.ModuleId.strut(strut_id)
+        self.coordinator = coordinator or pm.ModuleId.coordinator()
+        self.fmt = fmt
+        self.spec = spec
+        self.heartbeat_interval = heartbeat_interval
+        self.report_interval = report_interval
+        self.sides = {s: SideState(height_cmd=rest_height) for s in Side}
+        self.rest_height = rest_height
+        self.repeats = repeats  # frames per answer; a later broadcast starts a new answer
+        self.filter = StrutFilter(spec=spec)
+        self.yaw = YawFilter()
+        self.health = StrutHealth()
+        self.accel: F64 | None = None
+        self.gyro: F64 = np.zeros(3)
+        self.wheel_rate: F64 = np.zeros((2, 2))
+        self._enc_prev: tuple[float, F64] | None = None
+        self._last_imu: float | None = None
+        self._last_hb = -math.inf
+        self._last_rep = -math.inf
+        self._t0 = 0.0
+        self.q_h_s: tuple[float, float, float, float] | None = None
+        self.yaw_diff: float | None = None
+        self.outbox: list[Out] = []
+        self.answered: list[tuple[float, int, Side]] = []  # (t, request_id, side)
+
+    # ------------------------------------------------------------------ sensors
+    def start(self, now: float) -> None:
+        self._t0 = now
+        caps = pm.Capability.ENCODER | pm.Capability.LIFTER | pm.Capability.VEHICLE
+        self.outbox.append(
+            (self.coordinator, pm.Hello("freesn-strut/0.1", self.heartbeat_interval, int(caps)))
+        )
+
+    def on_error(self, bit: pm.Fault, exc: Exception) -> None:
+        self.health.fault(bit, f"{bit.name}: {exc}")
+
+    def on_encoders(self, now: float, angles: F64) -> None:
+        """Cumulative wheel angles (2, 2) rad → wheel rates (rad/s) for odometry (Eq. 7)."""
+        if self._enc_prev is not None and now > self._enc_prev[0]:
+            self.wheel_rate = (angles - self._enc_prev[1]) / (now - self._enc_prev[0])
+        self._enc_prev = (now, angles.copy())
+
+    def on_imu(self, now: float, accel: F64, gyro: F64) -> None:
+        """Strut filter step (Eq. 8) against the reference node (lower side if attached)."""
+        self.accel, self.gyro = accel, gyro
+        dt = 0.01 if self._last_imu is None else now - self._last_imu
+        self._last_imu = now
+        ref = self.reference_side()
+        if ref is None or dt <= 0.0:
+            return
+        st = self.sides[ref]
+        if st.node_q is None:
+            return
+        z_h = None
+        if st.p_n is not None and now - st.p_t < 0.2:
+            z_h = z_meas_h(st.p_n, ref, st.node_q)
+        est = self.filter.update(
+            gyro.tolist(),
+            accel.tolist(),
+            self.wheel_rate[int(ref)].tolist(),
+            st.node_q,
+            st.node_w,
+            z_h,
+            dt,
+            side=ref,
+        )
+        self.q_h_s = est.q_h_s
+        lo, up = self.sides[Side.LOWER], self.sides[Side.UPPER]
+        if ref is Side.LOWER and up.node_q is not None and lo.p_n and up.p_n:
+            # Sec. IV-B3, Eq. 16-19: yaw of H_upper-node in H_lower-node
+            zf = z_meas_h(lo.p_n, Side.LOWER, lo.node_q) if lo.node_q else None
+            zc = z_meas_h(up.p_n, Side.UPPER, up.node_q)
+            fresh = now - lo.p_t < 0.2 and now - up.p_t < 0.2
+            u = yaw_rate_input(est.q_h_s, est.omega_go_s, est.omega_go_s)
+            y = self.yaw.update(u, dt, zf if fresh else None, zc if fresh else None)
+            if y.status is not Status.UNINITIALISED and math.isfinite(y.yaw_diff):
+                self.yaw_diff = y.yaw_diff
+
+    def reference_side(self) -> Side | None:
+        if self.sides[Side.LOWER].node is not None:
+            return Side.LOWER
+        if self.sides[Side.UPPER].node is not None:
+            return Side.UPPER
+        return None
+
+    # ------------------------------------------------------------------ identification
+    def tilt(self) -> float | None:
+        """Angle (rad) between the strut z axis and the vertical, from the accelerometer."""
+        if self.accel is None:
+            return None
+        n = float(np.linalg.norm(self.accel))
+        if n < 1.0:
+            return None
+        return math.acos(max(-1.0, min(1.0, float(self.accel[2]) / n)))
+
+    def fits(self, req: pm.IdentifyRequest, side: Side) -> bool:
+        """Does ``side``'s connector fit the broadcast (Fig. 6)?  Lower: z_S = z_est_h; upper:
+        z_S = -z_est_h (Sec. IV-A); only the tilt is observable here."""
+        t = self.tilt()
+        if t is None:
+            return False
+        zz = req.z_est_h[2] * side.z_sign
+        want = math.acos(max(-1.0, min(1.0, zz)))
+        return abs(t - want) <= req.tolerance_rad
+
+    def _start_encoding(self, now: float, side: Side, request_id: int) -> None:
+        st = self.sides[side]
+        if st.encoder is None:
+            st.encoder = BitEncoder(
+                self.strut_id, side, self.fmt, rest_height=st.height_cmd, repeats=self.repeats
+            )
+            st.encoder.start(now)
+        st.request_id = request_id
+        self.answered.append((now, request_id, side))
+        bits = st.encoder.bits
+        value = 0
+        for b in bits:
+            value = (value << 1) | b
+        self.outbox.append(
+            (
+                self.coordinator,
+                pm.BitStreamStart(request_id, side, self.fmt.bit_rate, len(bits), value, 0, 0.0),
+            )
+        )
+
+    def _stop_encoding(self, side: Side) -> None:
+        self.sides[side].encoder = None
+
+    def on_message(self, now: float, src: pm.ModuleId, msg: pm.Message) -> pm.CommandAck | None:
+        if isinstance(msg, pm.IdentifyRequest):
+            if msg.candidates and self.strut_id not in msg.candidates:
+                return None
+            for side in Side:
+                if not msg.sides & (1 << int(side)):
+                    continue
+                st = self.sides[side]
+                if st.node is not None:
+                    continue  # already identified on a node
+                if self.fits(msg, side):
+                    self._start_encoding(now, side, msg.request_id)
+            return None
+        if isinstance(msg, pm.BitStreamStop):
+            for side in Side if msg.side is None else (msg.side,):
+                st = self.sides[side]
+                if msg.request_id == 0 or msg.request_id == st.request_id:
+                    self._stop_encoding(side)
+            return None
+        if isinstance(msg, pm.NodeReport):
+            for t in msg.tracks:
+                if t.strut_id == self.strut_id and t.side is not None:
+                    st = self.sides[t.side]
+                    st.node_q, st.node_w = msg.q_h_n, msg.omega_n
+                    st.p_n, st.p_t = t.p_n, now
+                    if st.node is None:
+                        st.node, st.track_id = src, t.track_id
+                        self._stop_encoding(t.side)
+            return None
+        if isinstance(msg, pm.AttachSide):
+            st = self.sides[msg.side]
+            if st.node != msg.node:
+                self.filter.reset(None)
+            st.node, st.track_id = msg.node, msg.track_id
+            if msg.node is not None:
+                self._stop_encoding(msg.side)
+            return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.MagnetHeight):
+            if not self.spec.magnet_height_min <= msg.height_m <= self.spec.magnet_height_max:
+                return pm.CommandAck(msg.command_id or 1, pm.AckStatus.REJECTED, "out of range")
+            self.sides[msg.side].height_cmd = msg.height_m
+            return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.WheelDrive):
+            st = self.sides[msg.side]
+            st.wheel_cmd = (msg.left_rad_s, msg.right_rad_s)
+            st.wheel_until = now + msg.duration_s
+            return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.StopAll):
+            for st in self.sides.values():
+                st.encoder = None
+                st.wheel_until = -math.inf
+            return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.Hello) and not msg.reply:
+            caps = pm.Capability.ENCODER | pm.Capability.LIFTER | pm.Capability.VEHICLE
+            self.outbox.append(
+                (src, pm.Hello("freesn-strut/0.1", self.heartbeat_interval, int(caps), True))
+            )
+            return None
+        if isinstance(msg, pm.Command):
+            return pm.CommandAck(msg.command_id or 1, pm.AckStatus.UNSUPPORTED)
+        return None
+
+    # ------------------------------------------------------------------ actuators / reports
+    def lifter_targets(self, now: float) -> dict[Side, float]:
+        """Magnet height target (m) per side: the bit schedule while encoding, else the command."""
+        out = {}
+        for side, st in self.sides.items():
+            if st.encoder is not None and not st.encoder.active:
+                st.encoder = None  # the requested repetitions were sent
+            out[side] = st.encoder.target_height(now) if st.encoder else st.height_cmd
+        return out
+
+    def wheel_targets(self, now: float) -> dict[Side, tuple[float, float]]:
+        return {
+            s: (st.wheel_cmd if now < st.wheel_until else (0.0, 0.0))
+            for s, st in self.sides.items()
+        }
+
+    def tick(self, now: float) -> None:
+        if now - self._last_rep >= self.report_interval:
+            self._last_rep = now
+            flags = 0
+            if self.sides[Side.LOWER].node is not None:
+                flags |= pm.StrutFlags.LOWER_ATTACHED
+            if self.sides[Side.UPPER].node is not None:
+                flags |= pm.StrutFlags.UPPER_ATTACHED
+            if any(st.encoder for st in self.sides.values()):
+                flags |= pm.StrutFlags.ENCODING
+            ref = self.reference_side()
+            q = self.q_h_s or (1.0, 0.0, 0.0, 0.0)
+            ws = self.wheel_rate.reshape(-1)
+            self.outbox.append(
+                (
+                    self.coordinator,
+                    pm.StrutReport(
+                        stamp_ns=int(now * 1e9),
+                        ref_node=None if ref is None else self.sides[ref].node,
+                        q_h_s=q,
+                        flags=int(flags),
+                        magnet_height=(
+                            self.sides[Side.LOWER].height_cmd,
+                            self.sides[Side.UPPER].height_cmd,
+                        ),
+                        yaw_diff=self.yaw_diff,
+                        attached=(self.sides[Side.LOWER].node, self.sides[Side.UPPER].node),
+                        wheel_speed=(float(ws[0]), float(ws[1]), float(ws[2]), float(ws[3])),
+                    ),
+                )
+            )
+        if now - self._last_hb >= self.heartbeat_interval:
+            self._last_hb = now
+            h = self.health
+            self.outbox.append(
+                (
+                    self.coordinator,
+                    pm.Heartbeat(
+                        max(0.0, now - self._t0),
+                        pm.Health(
+                            pm.HealthStatus.DEGRADED if h.faults else pm.HealthStatus.OK,
+                            h.faults,
+                            0.0,
+                            None,
+                            min(h.errors, 2**32 - 1),
+                            "; ".join(h.details)[-96:],
+                        ),
+                    ),
+                )
+            )
+            h.faults = 0
+
+    def drain(self) -> list[Out]:
+        out, self.outbox = self.outbox, []
+        return out

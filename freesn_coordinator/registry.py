@@ -1,0 +1,78 @@
+"""Module registry with liveness: a module is alive while authentic datagrams keep arriving.
+
+Every accepted datagram refreshes its sender; a module silent for ``timeout`` s (default 1.5 s =
+three 0.5 s heartbeats) is declared dead by :meth:`Registry.expire`, which returns the modules
+that just died so the daemon can update the topology (a killed agent is noticed within
+``timeout`` + one tick).  A module that speaks again is alive again (re-integrated).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol import messages as pm
+
+
+@dataclass
+class ModuleEntry:
+    module: pm.ModuleId
+    first_seen: float
+    last_seen: float
+    alive: bool = True
+    epoch: int = 0
+    status: pm.HealthStatus = pm.HealthStatus.STARTING
+    faults: int = 0
+    errors: int = 0
+    deaths: int = 0
+    detail: str = ""
+
+
+class Registry:
+    def __init__(self, timeout: float = 1.5) -> None:
+        if not timeout > 0:
+            raise ValueError("timeout must be > 0")
+        self.timeout = timeout
+        self.modules: dict[pm.ModuleId, ModuleEntry] = {}
+
+    def seen(self, now: float, module: pm.ModuleId, epoch: int = 0) -> bool:
+        """Refresh ``module``; True when it is new or comes back from the dead."""
+        e = self.modules.get(module)
+        if e is None:
+            self.modules[module] = ModuleEntry(module, now, now, epoch=epoch)
+            return True
+        e.last_seen = now
+        back = not e.alive or (epoch and e.epoch and epoch != e.epoch)
+        e.epoch = epoch or e.epoch
+        e.alive = True
+        return bool(back)
+
+    def health(self, module: pm.ModuleId, h: pm.Health) -> None:
+        e = self.modules.get(module)
+        if e is not None:
+            e.status, e.faults, e.errors, e.detail = h.status, h.faults, h.errors, h.detail
+
+    def expire(self, now: float) -> list[pm.ModuleId]:
+        dead = []
+        for e in self.modules.values():
+            if e.alive and now - e.last_seen > self.timeout:
+                e.alive = False
+                e.deaths += 1
+                dead.append(e.module)
+        return dead
+
+    def alive(self, kind: pm.ModuleKind | None = None) -> list[pm.ModuleId]:
+        return sorted(
+            m for m, e in self.modules.items() if e.alive and (kind is None or m.kind == kind)
+        )
+
+    def is_alive(self, module: pm.ModuleId) -> bool:
+        e = self.modules.get(module)
+        return e is not None and e.alive
+
+    def states(self, now: float) -> list[pm.ModuleState]:
+        return [
+            pm.ModuleState(
+                e.module, e.alive, max(0.0, now - e.last_seen), e.status, e.faults, e.epoch
+            )
+            for e in sorted(self.modules.values(), key=lambda e: e.module)
+        ]
