@@ -1,0 +1,480 @@
+"""Localizer datasets from the simulator (issue 3, item 6): ``freesn sim dataset``.
+
+A sample is one node with ``n`` connector arrays on it: positions uniform on the sphere (at least
+``min_separation_deg`` apart), headings uniform, magnet heights uniform in the attached range,
+each array one connector (side) of a strut drawn from ``strut_ids``; the node's world attitude is
+uniform (it sets the earth's field in the node frame).  The 42×3 readings go through
+:class:`freesn_sim.sensors.Mlx90393Array` of one of ``n_nodes`` simulated nodes.
+
+Speed: the field of one array at the sensor radius depends only on the sensor's direction in the
+array's own frame and on the gap, because the shell is spherically symmetric.  A
+:class:`ResponseTable` holds that field (shell model applied, free-space part from magpylib) on a
+(θ, φ, gap) grid per strut connector; a sample interpolates it (bilinear in θ, φ, cubic in the gap)
+instead of solving the shell model.  Arrays superpose linearly in the table path: the interaction
+of two arrays through the shell's saturation is left out here (it is in
+:class:`freesn_sim.field.NodeFieldModel`; ``tests/test_sim_dataset.py`` measures the difference).
+The earth's field enters through the l = 1 transmission T_1 (linear regime, 45 µT ≪ saturation).
+
+Tables are cached in memory and, if ``FREESN_SIM_CACHE`` names a directory (default
+``~/.cache/freesn_sim``; ``FREESN_SIM_CACHE=`` empty disables it), on disk, keyed by a hash of
+everything they depend on, so equal inputs give byte-identical datasets with or without a cache.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freesn_agent.errors import ConfigError
+from freesn_agent.frames import vehicle_matrix
+from freesn_agent.grid import grid
+from freesn_agent.ids import Side
+from freesn_agent.localizer.datafile import LocalizerData, labels_from_p_n
+from freesn_agent.quat import random as random_quat
+from freesn_agent.quat import to_matrix
+from freesn_agent.spec import SPEC, ModuleSpec
+
+from .field import EARTH_FIELD_W, ArrayPose, free_field
+from .sensors import DEFAULT_PARAMS, Mlx90393Array, SensorParams
+from .shell import ShellModel
+from .variation import StrutVariation
+
+F64 = NDArray[np.float64]
+
+GENERATOR = "freesn_sim.dataset v1"
+
+#: Highest magnet height (m) at which a connector is taken to stay attached.  Assumed: half of
+#: the lifter's upper range (Table I, 10 mm); Fig. 2a shows the attraction falling steeply with
+#: distance and the connector detaches "by retracting the magnets until the magnetic attraction is
+#: small enough" (Sec. II-B).  The world's detach threshold (KINEMATICS.md) should match it.
+ATTACH_HEIGHT_MAX = 0.005
+
+
+def attached_height_range(spec: ModuleSpec = SPEC) -> tuple[float, float]:
+    """``(min, max)`` magnet height (m) of an attached connector: Table I minimum to
+    :data:`ATTACH_HEIGHT_MAX`."""
+    return (spec.magnet_height_min, min(ATTACH_HEIGHT_MAX, spec.magnet_height_max))
+
+
+@dataclass(frozen=True)
+class TableGrid:
+    """Sampling of a :class:`ResponseTable` (angles in degrees, gap in m)."""
+
+    theta_fine_max: float = 60.0  # θ ≤ this at the fine step (the near field)
+    dtheta_fine: float = 0.5
+    dtheta_coarse: float = 1.0
+    dphi: float = 1.5
+    gap_max: float = 0.011  # Table I 10 mm + the height-offset tolerance
+    dgap: float = 0.0005
+
+    @property
+    def theta(self) -> F64:
+        n1 = round(self.theta_fine_max / self.dtheta_fine)
+        n2 = round((180.0 - self.theta_fine_max) / self.dtheta_coarse)
+        t = np.concatenate(
+            [
+                np.arange(n1) * self.dtheta_fine,
+                self.theta_fine_max + np.arange(n2 + 1) * self.dtheta_coarse,
+            ]
+        )
+        out: F64 = np.deg2rad(t)
+        return out
+
+    @property
+    def phi(self) -> F64:
+        out: F64 = np.deg2rad(np.arange(round(360.0 / self.dphi)) * self.dphi)
+        return out
+
+    @property
+    def gap(self) -> F64:
+        out: F64 = (np.arange(round(self.gap_max / self.dgap) + 1) * self.dgap).astype(np.float64)
+        return out
+
+    def theta_index(self, theta: F64) -> F64:
+        """Continuous index into :attr:`theta` for angles ``theta`` (rad)."""
+        t = np.rad2deg(theta)
+        n1 = round(self.theta_fine_max / self.dtheta_fine)
+        out: F64 = np.where(
+            t < self.theta_fine_max,
+            t / self.dtheta_fine,
+            n1 + (t - self.theta_fine_max) / self.dtheta_coarse,
+        )
+        return out
+
+
+class ResponseTable:
+    """Field ``(n_gap, n_theta, n_phi, 3)`` (T) of one connector's array at the sensor radius.
+
+    Coordinates: θ, φ are the polar angles of the sensor direction in the array frame V
+    (z = p_n, x = the vehicle's x); components are along V's axes; the gap is
+    ``max(0, magnet_height + height_offset)`` (:meth:`freesn_sim.field.ArrayPose.gap`).
+    Build with :meth:`build`; look up with :meth:`lookup`.
+    """
+
+    def __init__(self, values: NDArray[np.float32], tgrid: TableGrid) -> None:
+        self.values = values
+        self.tgrid = tgrid
+        self._flat = values.reshape(-1, 3)
+        self.n_gap, self.n_theta, self.n_phi = values.shape[:3]
+
+    @staticmethod
+    def build(
+        variation: StrutVariation,
+        side: Side,
+        shell: ShellModel | None,
+        spec: ModuleSpec = SPEC,
+        tgrid: TableGrid | None = None,
+    ) -> ResponseTable:
+        """Compute the table (≈ 0.5 s per gap value at l_max = 160 on one core)."""
+        tg = tgrid or TableGrid()
+        theta = tg.theta.copy()
+        theta[0] = 1e-4  # the pole itself is singular in (θ, φ); 1e-4 rad = 5 nm at r_s
+        theta[-1] = math.pi - 1e-4
+        phi = tg.phi
+        rs = spec.sensor_radius
+        T, P = np.meshgrid(theta, phi, indexing="ij")
+        pts = rs * np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1)
+        pts = pts.reshape(-1, 3)
+        z = np.array([0.0, 0.0, 1.0])
+        out = np.empty((len(tg.gap), len(theta), len(phi), 3), dtype=np.float32)
+        for i, gap in enumerate(tg.gap):
+            # array frame = node frame here: p_n = +z, heading 0 gives R_n_v = I
+            pose = ArrayPose(z, 0.0, float(gap) - variation.side(side)[2], variation, side)
+            b = free_field([pose], pts, spec).reshape(len(theta), len(phi), 3)
+            if shell is not None:
+                sp, nrm = shell.surface_points(None)
+                br = np.sum(free_field([pose], sp, spec) * nrm, axis=-1)
+                c = shell.correction_coefficients(br.reshape(shell.unit_grid.shape[:2]))
+                b = b + shell.field_on_polar_grid(c, rs, theta, phi)
+            out[i] = b
+        return ResponseTable(out, tg)
+
+    def lookup(self, v: F64, gap: F64) -> F64:
+        """Field ``(N, 3)`` (T, array frame) at unit directions ``v (N, 3)`` (array frame) and
+        gaps ``gap (N,)`` (m).  Bilinear in (θ, φ), cubic (Catmull-Rom) in the gap."""
+        tg = self.tgrid
+        theta = np.arccos(np.clip(v[:, 2], -1.0, 1.0))
+        phi = np.arctan2(v[:, 1], v[:, 0])
+        ut = tg.theta_index(theta)
+        it = np.clip(np.floor(ut).astype(np.int64), 0, self.n_theta - 2)
+        ft = np.clip(ut - it, 0.0, 1.0)
+        up = np.mod(np.rad2deg(phi) / tg.dphi, self.n_phi)
+        ip = np.floor(up).astype(np.int64) % self.n_phi
+        fp = up - np.floor(up)
+        ip1 = (ip + 1) % self.n_phi
+        ug = np.clip(gap / tg.dgap, 0.0, self.n_gap - 1.0)
+        ig = np.clip(np.floor(ug).astype(np.int64), 0, self.n_gap - 2)
+        fg = ug - ig
+        # Catmull-Rom weights for gap nodes ig-1, ig, ig+1, ig+2 (clamped at the ends)
+        f2, f3 = fg * fg, fg * fg * fg
+        wg = (
+            0.5 * (-f3 + 2 * f2 - fg),
+            0.5 * (3 * f3 - 5 * f2 + 2),
+            0.5 * (-3 * f3 + 4 * f2 + fg),
+            0.5 * (f3 - f2),
+        )
+        nt, npz = self.n_theta, self.n_phi
+        acc = np.zeros((len(v), 3))
+        for k, w in zip((-1, 0, 1, 2), wg, strict=True):
+            g = np.clip(ig + k, 0, self.n_gap - 1)
+            base_g = g * nt
+            for dt, wt in ((0, 1.0 - ft), (1, ft)):
+                row = (base_g + it + dt) * npz
+                b = (1.0 - fp)[:, None] * self._flat[row + ip] + fp[:, None] * self._flat[row + ip1]
+                acc += (w * wt)[:, None] * b
+        return acc
+
+
+# ---------------------------------------------------------------------- table cache
+
+_MEM_CACHE: dict[str, ResponseTable] = {}
+
+
+def _cache_dir() -> Path | None:
+    v = os.environ.get("FREESN_SIM_CACHE")
+    if v is None:
+        return Path.home() / ".cache" / "freesn_sim"
+    return Path(v) if v else None
+
+
+def _table_key(
+    variation: StrutVariation, side: Side, shell: ShellModel | None, spec: ModuleSpec, tg: TableGrid
+) -> str:
+    h = hashlib.sha256()
+    h.update(GENERATOR.encode())
+    h.update(json.dumps(asdict(spec), sort_keys=True, default=str).encode())
+    h.update(json.dumps(asdict(tg), sort_keys=True).encode())
+    h.update(json.dumps(None if shell is None else asdict(shell.params), sort_keys=True).encode())
+    h.update(np.int64(int(side)).tobytes())
+    for a in (variation.remanence_scale, variation.offset, variation.height_offset):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()[:24]
+
+
+def response_table(
+    variation: StrutVariation,
+    side: Side,
+    shell: ShellModel | None,
+    spec: ModuleSpec = SPEC,
+    tgrid: TableGrid | None = None,
+) -> ResponseTable:
+    """:meth:`ResponseTable.build`, cached in memory and on disk (module docstring)."""
+    tg = tgrid or TableGrid()
+    key = _table_key(variation, side, shell, spec, tg)
+    if key in _MEM_CACHE:
+        return _MEM_CACHE[key]
+    d = _cache_dir()
+    path = d / f"table-{key}.npy" if d is not None else None
+    table = None
+    if path is not None and path.exists():
+        try:
+            vals = np.load(path, allow_pickle=False)
+            if vals.shape == (len(tg.gap), len(tg.theta), len(tg.phi), 3):
+                table = ResponseTable(vals, tg)
+        except (OSError, ValueError):
+            table = None
+    if table is None:
+        table = ResponseTable.build(variation, side, shell, spec, tg)
+        if path is not None:
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                with open(tmp, "wb") as fh:
+                    np.save(fh, table.values)
+                os.replace(tmp, path)
+            except OSError:
+                pass
+    _MEM_CACHE[key] = table
+    return table
+
+
+# ---------------------------------------------------------------------- sampling
+
+
+def random_unit(rng: np.random.Generator, n: int) -> F64:
+    """``n`` unit vectors uniform on the sphere ``(n, 3)``."""
+    v = rng.standard_normal((n, 3))
+    out: F64 = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return out
+
+
+def draw_positions(
+    rng: np.random.Generator, counts: NDArray[np.int64], min_sep: float, max_arrays: int
+) -> F64:
+    """``(M, A, 3)`` positions (NaN padded): ``counts[i]`` uniform unit vectors per sample, any
+    two at least ``min_sep`` rad apart (random sequential addition, restarting a sample that
+    jams)."""
+    m = len(counts)
+    out = np.full((m, max_arrays, 3), np.nan)
+    out[:, 0] = random_unit(rng, m)
+    cos_max = math.cos(min_sep)
+    for i in np.flatnonzero(counts > 1):
+        n = int(counts[i])
+        for _attempt in range(1000):
+            pts = [out[i, 0]]
+            tries = 0
+            while len(pts) < n and tries < 2000:
+                tries += 1
+                c = random_unit(rng, 1)[0]
+                if all(float(np.dot(c, q)) <= cos_max for q in pts):
+                    pts.append(c)
+            if len(pts) == n:
+                out[i, :n] = np.array(pts)
+                break
+            out[i, 0] = random_unit(rng, 1)[0]
+        else:  # pragma: no cover - only for packings that are nearly impossible
+            raise ConfigError(
+                f"n_arrays: cannot place {n} arrays {math.degrees(min_sep):.0f}° apart"
+            )
+    return out
+
+
+def _parse_counts(n_arrays: int | tuple[int, int]) -> tuple[int, int]:
+    if isinstance(n_arrays, int | np.integer):
+        lo = hi = int(n_arrays)
+    else:
+        lo, hi = (int(x) for x in n_arrays)
+    if not 1 <= lo <= hi <= 12:
+        raise ConfigError(f"n_arrays must lie in 1..12 (min ≤ max), got {n_arrays}")
+    return lo, hi
+
+
+def generate(
+    n_samples: int,
+    n_arrays: int | tuple[int, int] = 1,
+    strut_ids: Sequence[int] = (0, 1, 2, 3, 4),
+    seed: int = 0,
+    min_separation_deg: float = 55.0,
+    height_range: tuple[float, float] | None = None,
+    dead_sensors: int = 0,
+    stuck_sensors: int = 0,
+    shell: bool | ShellModel = True,
+    n_nodes: int = 1,
+    variation_seed: int = 0,
+    sensor_params: SensorParams = DEFAULT_PARAMS,
+    gain_sel: int = 0,
+    res: int = 1,
+    earth_field_w: Sequence[float] = tuple(EARTH_FIELD_W),
+    spec: ModuleSpec = SPEC,
+    tgrid: TableGrid | None = None,
+    chunk: int = 4096,
+) -> LocalizerData:
+    """Simulate ``n_samples`` localizer samples (module docstring); returns :class:`LocalizerData`.
+
+    ``n_arrays``: arrays per sample, an int or ``(min, max)`` drawn uniformly per sample.
+    ``strut_ids``: the strut population (variations from ``(strut_id, variation_seed)``); arrays
+    in one sample belong to different struts when there are enough struts.  ``height_range``:
+    magnet heights (m), default :func:`attached_height_range`.  ``dead_sensors`` /
+    ``stuck_sensors``: sensors per sample with an I2C error (NaN, ``dead`` mask) / a stuck code.
+    ``shell``: ``True`` (default model), ``False`` (free space) or a :class:`ShellModel`.
+    ``n_nodes``: simulated nodes whose per-sensor errors the samples share (round-robin by rng).
+    The result depends only on the arguments (byte-identical files for equal arguments).
+    """
+    if n_samples < 1:
+        raise ConfigError(f"n_samples must be ≥ 1, got {n_samples}")
+    lo, hi = _parse_counts(n_arrays)
+    struts = [int(s) for s in strut_ids]
+    if not struts or any(s < 0 for s in struts):
+        raise ConfigError(f"strut_ids must be non-empty and ≥ 0, got {strut_ids}")
+    hr = attached_height_range(spec) if height_range is None else tuple(height_range)
+    if not (spec.magnet_height_min <= hr[0] <= hr[1] <= spec.magnet_height_max):
+        raise ConfigError(
+            f"height_range {hr} must lie within Table I's "
+            f"[{spec.magnet_height_min}, {spec.magnet_height_max}] m"
+        )
+    if not 0 <= dead_sensors + stuck_sensors <= 42:
+        raise ConfigError("dead_sensors + stuck_sensors must lie in 0..42")
+    if n_nodes < 1:
+        raise ConfigError(f"n_nodes must be ≥ 1, got {n_nodes}")
+    if shell is True:
+        shell_model: ShellModel | None = ShellModel(spec=spec)
+    elif shell is False:
+        shell_model = None
+    else:
+        shell_model = shell
+    tg = tgrid or TableGrid()
+
+    ss = np.random.SeedSequence(int(seed))
+    r_pose, r_node, r_fault = (np.random.default_rng(s) for s in ss.spawn(3))
+    m = int(n_samples)
+    # ---- ground truth draws (all vectorised, fixed order) ----
+    counts = r_pose.integers(lo, hi + 1, m) if hi > lo else np.full(m, lo, dtype=np.int64)
+    p_n = draw_positions(r_pose, counts, math.radians(min_separation_deg), hi)
+    heading = r_pose.uniform(-math.pi, math.pi, (m, hi))
+    height = r_pose.uniform(hr[0], hr[1], (m, hi))
+    if len(struts) >= hi:
+        keys = r_pose.random((m, len(struts)))
+        strut_idx = np.argsort(keys, axis=1)[:, :hi]  # distinct struts per sample
+    else:
+        strut_idx = r_pose.integers(0, len(struts), (m, hi))
+    sides = r_pose.integers(0, 2, (m, hi))
+    q_w_n = random_quat(m, r_pose)
+    node_of = r_pose.integers(0, n_nodes, m)
+    slots = np.arange(hi)[None, :] < counts[:, None]
+    p_n[~slots] = np.nan
+    heading[~slots] = np.nan
+    height[~slots] = np.nan
+    strut_arr = np.where(slots, np.asarray(struts)[strut_idx], -1)
+
+    # ---- nodes and tables ----
+    nodes = [
+        Mlx90393Array(r_node, sensor_params, gain_sel=gain_sel, res=res) for _ in range(n_nodes)
+    ]
+    variations = {s: StrutVariation.draw(s, variation_seed, spec) for s in set(strut_arr[slots])}
+    tables: dict[tuple[int, int], ResponseTable] = {}
+    for s in sorted(variations):
+        for side in (Side.LOWER, Side.UPPER):
+            if np.any((strut_arr == s) & (sides == int(side))):
+                tables[(s, int(side))] = response_table(variations[s], side, shell_model, spec, tg)
+    t1 = float(shell_model.T[1]) if shell_model is not None else 1.0
+    b_earth_w = np.asarray(earth_field_w, dtype=np.float64)
+
+    sites = grid().sites  # (42, 3)
+    readings = np.empty((m, 42, 3), dtype=np.float32)
+    dead = np.zeros((m, 42), dtype=bool)
+    for c0 in range(0, m, chunk):
+        c1 = min(m, c0 + chunk)
+        n = c1 - c0
+        R_w_n = to_matrix(q_w_n[c0:c1])  # (n, 3, 3)
+        b = np.broadcast_to(
+            t1 * np.einsum("nji,j->ni", R_w_n, b_earth_w)[:, None, :], (n, 42, 3)
+        ).copy()
+        for a in range(hi):
+            sl = slots[c0:c1, a]
+            if not sl.any():
+                continue
+            idx = np.flatnonzero(sl)
+            R = vehicle_matrix(p_n[c0 + idx, a], heading[c0 + idx, a])  # (k, 3, 3)
+            v = np.einsum("kji,mj->kmi", R, sites)  # sensor directions in the array frame
+            for key, table in tables.items():
+                sel = (strut_arr[c0 + idx, a] == key[0]) & (sides[c0 + idx, a] == key[1])
+                if not sel.any():
+                    continue
+                k = idx[sel]
+                off = variations[key[0]].height_offset[key[1]]
+                gap = np.maximum(0.0, height[c0 + k, a] + off)
+                vv = v[sel].reshape(-1, 3)
+                bv = table.lookup(vv, np.repeat(gap, 42)).reshape(len(k), 42, 3)
+                b[k] += np.einsum("kij,kmj->kmi", R[sel], bv)
+        # ---- sensors ----
+        out = np.empty((n, 42, 3))
+        for j, node in enumerate(nodes):
+            sel = node_of[c0:c1] == j
+            if sel.any():
+                out[sel] = node.codes(b[sel]) * node.lsb
+        if dead_sensors or stuck_sensors:
+            perm = np.argsort(r_fault.random((n, 42)), axis=1)
+            dmask = np.zeros((n, 42), dtype=bool)
+            np.put_along_axis(dmask, perm[:, :dead_sensors], True, axis=1)
+            if stuck_sensors:
+                smask = np.zeros((n, 42), dtype=bool)
+                np.put_along_axis(
+                    smask, perm[:, dead_sensors : dead_sensors + stuck_sensors], True, axis=1
+                )
+                lsb = nodes[0].lsb
+                code = r_fault.integers(nodes[0].code_min, nodes[0].code_max + 1, (n, 42, 3))
+                out = np.where(smask[:, :, None], code * lsb, out)
+            out[dmask] = np.nan
+            dead[c0:c1] = dmask
+        readings[c0:c1] = out.astype(np.float32)
+
+    tri, sac = labels_from_p_n(p_n)
+    meta: dict[str, Any] = {
+        "generator": GENERATOR,
+        "seed": int(seed),
+        "n_samples": m,
+        "n_arrays": [lo, hi],
+        "strut_ids": struts,
+        "variation_seed": int(variation_seed),
+        "min_separation_deg": float(min_separation_deg),
+        "height_range_m": [float(hr[0]), float(hr[1])],
+        "dead_sensors": int(dead_sensors),
+        "stuck_sensors": int(stuck_sensors),
+        "n_nodes": int(n_nodes),
+        "shell": None if shell_model is None else asdict(shell_model.params),
+        "mlx": {"gain_sel": gain_sel, "res": res},
+        "sensor_params": asdict(sensor_params),
+        "earth_field_w_T": [float(x) for x in b_earth_w],
+        "table_grid": asdict(tg),
+    }
+    return LocalizerData(
+        readings=readings,
+        p_n=p_n,
+        n_arrays=counts.astype(np.int64),
+        triangle=tri,
+        sac=sac,
+        magnet_height=height,
+        heading=heading,
+        strut_id=strut_arr.astype(np.int64),
+        dead=dead,
+        meta=meta,
+    )

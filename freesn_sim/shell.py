@@ -1,0 +1,273 @@
+"""The node's 0.8 mm low-carbon-steel shell: linear multipole transmission plus saturation.
+
+Model (PHYSICS.md, "Shell"): the field inside the shell (r < a) is harmonic, so it is fixed by its
+normal component ``B_r`` on the inner surface r = a (an interior Neumann problem).  The model
+computes that normal flux density from the free-space source field in two steps:
+
+1. **Linear shell** (Bidinosti & Martin, AIP Advances 4, 047135, 2014, Eq. for a source outside a
+   thick spherical shell of relative permeability μ): each multipole order l of the outside
+   source's field is multiplied inside by
+
+       T_l = (2l+1)² μ / [(lμ+l+1)((l+1)μ+l) − l(l+1)(μ−1)² (a/b)^(2l+1)].
+
+   For l = 1 this is the classic spherical-shield factor 9μ / [(2μ+1)(μ+2) − 2(μ−1)²(a/b)³]
+   (e.g. Jackson, *Classical Electrodynamics*, 3rd ed., Sec. 5.12).
+
+2. **Saturation** (thin-sheet flux capacity): the steel diverts the normal flux it shields,
+   ``d = B_r,free − B_r,lin``, sideways through the sheet.  Around a pole patch of radius ρ the
+   sheet can carry at most ``2π ρ t B_s`` through the patch perimeter, so it can divert a normal
+   flux density of at most ``d_c = κ · 2 t B_s / ρ`` (t thickness, B_s saturation flux density,
+   ρ the magnet radius, κ a calibration factor).  The diverted part is limited smoothly,
+   ``d_sat = d_c tanh(d / d_c)``; the rest passes through as through a saturated (μ_diff ≈ 1) sheet:
+
+       B_r,in(a) = B_r,free(a) − d_c tanh((B_r,free(a) − B_r,lin(a)) / d_c).
+
+   For |d| ≪ d_c (the earth's field, far sensors) this is the linear shell to O((d/d_c)²); for
+   |d| ≫ d_c (under the magnets) the shell removes only ``d_c``.  μ → 1 gives d = 0: free space.
+
+The interior field is then the harmonic (Neumann) extension of ``B_r,in(a)``: per order l,
+``B = −∇Φ`` with ``Φ_lm = −(a/l) c_lm (r/a)^l Y_lm``.  It is curl- and divergence-free by
+construction; the monopole (l = 0, net flux) is dropped because div B = 0.
+
+Numerics: ``B_r`` is sampled on a Gauss–Legendre × uniform-longitude grid of the sphere r = a
+(``l_max + 1`` latitudes × ``2 l_max + 2`` longitudes) in a *computation frame* C, transformed
+with an FFT in longitude and a Legendre quadrature in latitude (orthonormal associated Legendre
+functions from scipy).  At the sensor radius order l is damped by (r_s/a)^(l−1) = 0.895^(l−1), so
+``l_max`` = 160 leaves ≈ 2e-8 of the highest order; the saturated field converges to ≈ 0.3 %
+(l_max 120 → 160 → 200: 23.71, 23.94, 23.98 mT at the nearest sensor) and the μ = 1 model equals
+magpylib to ≈ 1e-9 T because the free-space part is kept exact (see
+:meth:`ShellModel.correction_coefficients`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.special import assoc_legendre_p_all, roots_legendre
+
+from freesn_agent.spec import SPEC, ModuleSpec
+
+F64 = NDArray[np.float64]
+C128 = NDArray[np.complex128]
+
+
+def transmission(l: F64 | int, mu: float, a: float, b: float) -> F64:
+    """Linear-shell transmission T_l (Bidinosti & Martin 2014) for orders ``l`` (array or int).
+
+    Source outside a shell of relative permeability ``mu``, inner radius ``a``, outer ``b`` (m);
+    T_l multiplies the order-l part of the field everywhere inside r < a.
+    """
+    ll = np.asarray(l, dtype=np.float64)
+    num = (2.0 * ll + 1.0) ** 2 * mu
+    den = (ll * mu + ll + 1.0) * ((ll + 1.0) * mu + ll) - ll * (ll + 1.0) * (mu - 1.0) ** 2 * (
+        a / b
+    ) ** (2.0 * ll + 1.0)
+    out: F64 = num / den
+    return out
+
+
+@dataclass(frozen=True)
+class ShellParams:
+    """Parameters of the shell model, each with its source (PHYSICS.md, "Shell")."""
+
+    # Relative permeability of the unsaturated low-carbon steel.  Cold-rolled low-carbon sheet
+    # (DC01/AISI 1008-1010) has μ_r ≈ 200-300 initial and 1,000-3,000 maximum (e.g. ASM Handbook
+    # vol. 2, soft magnetic steels); 1,000 is a mid value used throughout ANCHORS.md.
+    mu_r: float = 1000.0
+    # Saturation flux density of low-carbon steel: J_s of iron 2.15 T; 1010 steel reaches
+    # ≈ 2.0 T at H ≈ 20 kA/m (ASM Handbook vol. 2).
+    b_sat: float = 2.0
+    # Pole patch radius ρ in d_c = κ·2·t·B_s/ρ: the magnet radius (Table I, D = 10 mm).
+    pole_radius: float = 0.005
+    # Calibration factor κ of the flux capacity.  κ = 1 is the bare perimeter argument (no
+    # fitting); PHYSICS.md discusses why the real value may differ (μ_diff > 1 in the saturated
+    # region, opposite poles 10 mm apart).  With κ = 1 the nearest sensor reads ≈ 24 mT with the
+    # magnets touching the shell, inside the MLX90393's range, as the paper's working node implies.
+    capacity_factor: float = 1.0
+    saturation: bool = True  # False: the linear shell only (for tests and comparison)
+    l_max: int = 160  # highest multipole order kept (see module docstring)
+
+
+class ShellModel:
+    """The shell model for one node (spherically symmetric, so one instance serves any frame).
+
+    Call :meth:`interior_coefficients` with the free-space ``B_r`` sampled at
+    :meth:`surface_points`, then :meth:`field_at` / :meth:`field_on_polar_grid` to evaluate the
+    field inside the shell.  :meth:`interior_field` does both for a source given as a function.
+    """
+
+    def __init__(self, params: ShellParams | None = None, spec: ModuleSpec = SPEC) -> None:
+        self.params = params if params is not None else ShellParams()
+        self.spec = spec
+        self.a = spec.shell_inner_radius
+        self.b = spec.node_radius
+        lm = self.params.l_max
+        if lm < 2:
+            raise ValueError("ShellParams.l_max must be ≥ 2")
+        if self.params.mu_r < 1.0:
+            raise ValueError("ShellParams.mu_r must be ≥ 1")
+        self.l = np.arange(lm + 1, dtype=np.float64)
+        self.T = transmission(self.l, self.params.mu_r, self.a, self.b)  # (L+1,)
+        x, w = roots_legendre(lm + 1)
+        self._x = x  # cos θ of the latitude nodes
+        self._w = w
+        self.n_phi = 2 * lm + 2
+        self._phi = 2.0 * math.pi * np.arange(self.n_phi) / self.n_phi
+        p = assoc_legendre_p_all(lm, lm, x, norm=True)[0]  # (L+1, 2L+1, nθ)
+        # orthonormal in x on [-1, 1]; keep m ≥ 0 and zero the l < m entries
+        self._P = np.ascontiguousarray(p[:, : lm + 1, :])  # (l, m, j)
+        # the Fourier coefficient of longitude-order m for a real function: G_m + conj at -m
+        self._sm = np.where(np.arange(lm + 1) == 0, 1.0, 2.0)
+
+    # ------------------------------------------------------------------ constants
+    @property
+    def capacity(self) -> float:
+        """d_c (T): normal flux density the sheet can divert before saturating (see docstring)."""
+        p = self.params
+        return p.capacity_factor * 2.0 * self.spec.shell_thickness * p.b_sat / p.pole_radius
+
+    @cached_property
+    def unit_grid(self) -> F64:
+        """Unit vectors ``(nθ, nφ, 3)`` of the surface grid in the computation frame."""
+        st = np.sqrt(1.0 - self._x**2)
+        return np.stack(
+            [
+                st[:, None] * np.cos(self._phi)[None, :],
+                st[:, None] * np.sin(self._phi)[None, :],
+                np.repeat(self._x[:, None], self.n_phi, axis=1),
+            ],
+            axis=-1,
+        )
+
+    def surface_points(self, R_n_c: F64 | None = None) -> tuple[F64, F64]:
+        """Surface grid on r = a: ``(points (nθ·nφ, 3) m, normals (nθ·nφ, 3))`` in the NODE frame.
+
+        ``R_n_c`` rotates the computation frame into the node frame (identity if None).
+        """
+        u = self.unit_grid.reshape(-1, 3)
+        if R_n_c is not None:
+            u = u @ np.asarray(R_n_c).T
+        return self.a * u, u
+
+    # ------------------------------------------------------------------ transforms
+    def analyse(self, g: F64) -> C128:
+        """Coefficients ``c[..., l, m]`` (m ≥ 0) of real surface functions ``g (..., nθ, nφ)``."""
+        gm = np.fft.rfft(g, axis=-1)[..., : self.params.l_max + 1] / self.n_phi  # (..., j, m)
+        out: C128 = np.einsum("lmj,j,...jm->...lm", self._P, self._w, gm)
+        return out
+
+    def synthesise_grid(self, c: C128) -> F64:
+        """Surface function ``(..., nθ, nφ)`` on the quadrature grid from coefficients."""
+        gm = np.einsum("lmj,...lm->...jm", self._P, c)  # (..., j, m)
+        out: F64 = np.fft.irfft(gm * self.n_phi, n=self.n_phi, axis=-1)
+        return out
+
+    def correction_coefficients(self, br_free: F64) -> C128:
+        """Coefficients of the shell's correction to the normal field on r = a.
+
+        ``br_free (..., nθ, nφ)`` is the free-space ``B_r(a)`` (T) on the surface grid.  Returns
+        the coefficients of ``B_r,in(a) − B_r,free(a) = −d_c tanh(d / d_c)`` (saturating) or
+        ``−d`` (linear), with ``d = B_r,free − Σ_l T_l B_r,free,l`` (module docstring).  The
+        interior field is the free-space field plus the harmonic extension of this correction;
+        writing it as a correction keeps the near-singular free-space part exact (magpylib).
+        """
+        c_free = self.analyse(br_free)
+        d = br_free - self.synthesise_grid(c_free * self.T[:, None])
+        if self.params.saturation:
+            dc = self.capacity
+            corr = -dc * np.tanh(d / dc)
+        else:
+            corr = -d
+        c = self.analyse(corr)
+        c[..., 0, :] = 0.0
+        return c
+
+    # ------------------------------------------------------------------ evaluation
+    def _radial_factors(self, rho: F64) -> tuple[F64, F64]:
+        """``(ρ^(l−1), ρ^(l−1)/l)`` for l ≥ 1, zero for l = 0; ``rho (n,)`` → ``(L+1, n)``."""
+        if np.any(rho >= 1.0):
+            raise ValueError("shell model: evaluation points must lie inside the shell (r < a)")
+        l = self.l[:, None]
+        f = np.where(l >= 1.0, rho[None, :] ** np.maximum(l - 1.0, 0.0), 0.0)
+        return f, np.where(l >= 1.0, f / np.maximum(l, 1.0), 0.0)
+
+    def field_at(self, c: C128, points_c: F64) -> F64:
+        """Field ``(..., n, 3)`` (T, computation frame) at points ``(n, 3)`` (m, comp. frame)."""
+        pts = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
+        r = np.linalg.norm(pts, axis=-1)
+        u = pts / r[:, None]
+        z = np.clip(u[:, 2], -1.0, 1.0)
+        st = np.sqrt(np.maximum(1.0 - z * z, 1e-300))
+        phi = np.arctan2(u[:, 1], u[:, 0])
+        lm = self.params.l_max
+        pd = assoc_legendre_p_all(lm, lm, z, norm=True, diff_n=1)
+        p, dp = pd[0][:, : lm + 1], pd[1][:, : lm + 1]  # (l, m, n), d/dz
+        f_r, f_t = self._radial_factors(r / self.a)
+        m = np.arange(lm + 1)
+        e = self._sm[:, None] * np.exp(1j * m[:, None] * phi[None, :])  # (m, n)
+        br = np.real(np.einsum("...lm,lmn,ln,mn->...n", c, p, f_r, e))
+        cf = c[..., :, :, None] * f_t[:, None, :]  # (..., l, m, n)
+        bt = np.real(np.einsum("...lmn,lmn,mn->...n", cf, dp, e)) * (-st)
+        bp = np.real(np.einsum("...lmn,lmn,mn->...n", cf, p, 1j * m[:, None] * e)) / st
+        ct, cp = np.cos(phi), np.sin(phi)
+        rhat = u
+        that = np.stack([z * ct, z * cp, -st], axis=-1)
+        phat = np.stack([-cp, ct, np.zeros_like(ct)], axis=-1)
+        out: F64 = br[..., None] * rhat + bt[..., None] * that + bp[..., None] * phat
+        return out
+
+    def field_on_polar_grid(self, c: C128, radius: float, theta: F64, phi: F64) -> F64:
+        """Field ``(..., nt, nphi, 3)`` (T, comp. frame Cartesian) on a (θ, φ) grid at ``radius``.
+
+        Separable evaluation for response tables; θ must avoid exactly 0 and π (use ≥ 1e-4 rad).
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        phi = np.asarray(phi, dtype=np.float64)
+        z = np.cos(theta)
+        st = np.sin(theta)
+        lm = self.params.l_max
+        pd = assoc_legendre_p_all(lm, lm, z, norm=True, diff_n=1)
+        p, dp = pd[0][:, : lm + 1], pd[1][:, : lm + 1]  # (l, m, t)
+        f_r, f_t = self._radial_factors(np.array([radius / self.a]))
+        m = np.arange(lm + 1)
+        e = self._sm[:, None] * np.exp(1j * m[:, None] * phi[None, :])  # (m, k)
+        ar = np.einsum("...lm,lmt->...mt", c * f_r[:, 0][:, None], p)
+        ct_ = c * f_t[:, 0][:, None]
+        at = np.einsum("...lm,lmt->...mt", ct_, dp) * (-st)
+        ap = np.einsum("...lm,lmt->...mt", ct_, p) / st
+        br = np.real(np.einsum("...mt,mk->...tk", ar, e))
+        bt = np.real(np.einsum("...mt,mk->...tk", at, e))
+        bp = np.real(np.einsum("...mt,mk->...tk", ap, 1j * m[:, None] * e))
+        T, P = np.meshgrid(theta, phi, indexing="ij")
+        sT, cT, sP, cP = np.sin(T), np.cos(T), np.sin(P), np.cos(P)
+        rhat = np.stack([sT * cP, sT * sP, cT], axis=-1)
+        that = np.stack([cT * cP, cT * sP, -sT], axis=-1)
+        phat = np.stack([-sP, cP, np.zeros_like(cP)], axis=-1)
+        out: F64 = br[..., None] * rhat + bt[..., None] * that + bp[..., None] * phat
+        return out
+
+    def interior_field(
+        self,
+        source: Callable[[F64], F64],
+        points_n: F64,
+        R_n_c: F64 | None = None,
+    ) -> F64:
+        """Field ``(n, 3)`` (T, node frame) inside the shell at ``points_n (n, 3)`` (m, node frame).
+
+        ``source(points (k, 3)) -> B (k, 3)`` gives the free-space field (node frame) of all
+        outside sources.  ``R_n_c`` (3, 3): computation frame → node frame; pick it so that no
+        evaluation point lies on the computation frame's z axis.
+        """
+        R = np.eye(3) if R_n_c is None else np.asarray(R_n_c, dtype=np.float64)
+        pts, nrm = self.surface_points(R)
+        b = source(pts)
+        br = np.sum(b * nrm, axis=-1).reshape(self.unit_grid.shape[:2])
+        c = self.correction_coefficients(br)
+        p_n = np.asarray(points_n, dtype=np.float64).reshape(-1, 3)
+        out: F64 = source(p_n) + self.field_at(c, p_n @ R) @ R.T
+        return out
