@@ -1,0 +1,224 @@
+"""Thin asyncio shell over :class:`protocol.link.Link`: one UDP socket, one timer, no logic.
+
+::
+
+    link = Link(ModuleId.node(1), key, epoch)
+    ep = await open_endpoint(link, ("127.0.0.1", 0))          # or on_event=callback
+    ep.send(NodeReport(...), coord_addr, ModuleId.coordinator())
+    ev = await ep.recv()                                     # Received / PeerUp / ...
+    ep.close(); await ep.wait_closed()
+
+Every received datagram goes through ``link.receive_datagram`` (which never raises); events go
+to ``on_event`` if given (called synchronously in the event loop; an exception there is logged
+and counted, never propagated into the transport) or else into a bounded queue (oldest event
+dropped and counted when full).  After every receive, send and timer the link's outgoing
+datagrams are flushed and the single ``loop.call_later`` timer re-armed at
+``link.next_timer()``.  ICMP errors reported by ``error_received`` are counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from typing import Any
+
+from .faults import FaultConfig, FaultModel, FaultyTransport
+from .link import Addr, Event, Link, Received
+from .messages import AckStatus, CommandAck, Message, ModuleId
+
+log = logging.getLogger(__name__)
+
+
+class Endpoint(asyncio.DatagramProtocol):
+    """A bound UDP endpoint driving a :class:`Link`; create it with :func:`open_endpoint`."""
+
+    def __init__(
+        self,
+        link: Link,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        on_event: Callable[[Event], None] | None = None,
+        faults: FaultConfig | None = None,
+        queue_size: int = 4096,
+    ) -> None:
+        self.link = link
+        self.clock = clock
+        self.on_event = on_event
+        self.events: asyncio.Queue[Event] = asyncio.Queue(queue_size)
+        self.fault_model = FaultModel(faults) if faults is not None and faults.active else None
+        self.transport_errors = 0
+        self.last_transport_error: Exception | None = None
+        self.queue_overflow = 0
+        self.callback_errors = 0
+        self._transport: asyncio.DatagramTransport | FaultyTransport | None = None
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_at: float | None = None
+        self._closed: asyncio.Future[None] | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # ------------------------------------------------------------ DatagramProtocol
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        assert isinstance(transport, asyncio.DatagramTransport)
+        self._loop = asyncio.get_running_loop()
+        self._closed = self._loop.create_future()
+        self._transport = (
+            FaultyTransport(transport, self.fault_model, self._loop)
+            if self.fault_model is not None
+            else transport
+        )
+        self._service()
+
+    def datagram_received(self, data: bytes, addr: Addr) -> None:
+        self._deliver(self.link.receive_datagram(data, addr, self.clock()))
+        self._service()
+
+    def error_received(self, exc: Exception) -> None:
+        self.transport_errors += 1
+        self.last_transport_error = exc
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._closed is not None and not self._closed.done():
+            self._closed.set_result(None)
+
+    # ------------------------------------------------------------ API
+
+    @property
+    def local_addr(self) -> Addr:
+        """The bound ``(host, port)``."""
+        if self._transport is None:
+            raise RuntimeError("endpoint is not open")
+        addr: Addr = self._transport.get_extra_info("sockname")
+        return addr
+
+    @property
+    def closing(self) -> bool:
+        return self._transport is None or self._transport.is_closing()
+
+    def send(self, msg: Message, addr: Addr, dst: ModuleId) -> Message:
+        """:meth:`Link.send` and flush now; returns the message as sent (command id set)."""
+        m = self.link.send(msg, addr, dst)
+        self._service()
+        return m
+
+    def send_to(self, msg: Message, dst: ModuleId) -> Message:
+        m = self.link.send_to(msg, dst)
+        self._service()
+        return m
+
+    def ack(self, received: Received, status: AckStatus = AckStatus.OK,
+            detail: str = "") -> CommandAck:
+        a = self.link.ack(received, status, detail)
+        self._service()
+        return a
+
+    def poke(self) -> None:
+        """Flush and re-arm after changing the link directly (e.g. ``add_heartbeat``)."""
+        self._service()
+
+    async def recv(self) -> Event:
+        """The next event (only when no ``on_event`` callback was given)."""
+        return await self.events.get()
+
+    def stats(self) -> dict[str, Any]:
+        """Link counters plus transport errors, queue overflow and fault-injector counters."""
+        d = self.link.stats.as_dict()
+        d["transport_errors"] = self.transport_errors
+        d["queue_overflow"] = self.queue_overflow
+        d["callback_errors"] = self.callback_errors
+        if self.fault_model is not None:
+            d["faults"] = self.fault_model.stats.as_dict()
+        return d
+
+    def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        if self._transport is not None and not self._transport.is_closing():
+            self._transport.close()
+
+    async def wait_closed(self) -> None:
+        if self._closed is not None:
+            await self._closed
+
+    # ------------------------------------------------------------ internals
+
+    def _deliver(self, events: list[Event]) -> None:
+        for ev in events:
+            if self.on_event is not None:
+                try:
+                    self.on_event(ev)
+                except Exception:
+                    self.callback_errors += 1
+                    log.exception("on_event callback failed for %s", type(ev).__name__)
+                continue
+            if self.events.full():
+                self.events.get_nowait()
+                self.queue_overflow += 1
+            self.events.put_nowait(ev)
+
+    def _flush(self) -> None:
+        out = self.link.datagrams_to_send(self.clock())
+        tr = self._transport
+        if tr is None or tr.is_closing():
+            return
+        for data, addr in out:
+            try:
+                tr.sendto(data, addr)
+            except OSError as exc:  # e.g. EHOSTUNREACH reported synchronously
+                self.error_received(exc)
+
+    def _service(self) -> None:
+        self._flush()
+        self._arm()
+
+    def _arm(self) -> None:
+        if self._loop is None or self.closing:
+            return
+        t = self.link.next_timer()
+        if t is None:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+                self._timer_at = None
+            return
+        if self._timer is not None and self._timer_at is not None and self._timer_at <= t:
+            return  # already armed at or before the deadline
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_at = t
+        self._timer = self._loop.call_later(max(0.0, t - self.clock()), self._on_timer)
+
+    def _on_timer(self) -> None:
+        self._timer = None
+        self._timer_at = None
+        self._deliver(self.link.handle_timer(self.clock()))
+        self._service()
+
+
+async def open_endpoint(
+    link: Link,
+    local_addr: Addr = ("127.0.0.1", 0),
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    on_event: Callable[[Event], None] | None = None,
+    faults: FaultConfig | None = None,
+    queue_size: int = 4096,
+) -> Endpoint:
+    """Bind a UDP socket at ``local_addr`` (port 0: any free port) and return its endpoint.
+
+    ``faults`` (if active) puts a seeded :class:`~protocol.faults.FaultyTransport` under the
+    outgoing datagrams.  Raises ``OSError`` if the address cannot be bound.
+    """
+    loop = asyncio.get_running_loop()
+    _, proto = await loop.create_datagram_endpoint(
+        lambda: Endpoint(link, clock=clock, on_event=on_event, faults=faults,
+                         queue_size=queue_size),
+        local_addr=local_addr,
+    )
+    return proto

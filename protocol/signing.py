@@ -1,0 +1,326 @@
+"""Datagram authentication: swarm key files, HMAC-SHA256 tags, boot epochs and the replay window.
+
+Design anchored on MAVLink 2 signing (ANCHORS.md "Protocol") and meant to do at least as well:
+
+* **MAC.** MAVLink 2 uses ``SHA-256(key ‖ message)`` truncated to 48 bits.  Here the tag is
+  ``HMAC-SHA256(key, header ‖ payload)`` truncated to ``TAG_LEN`` = 16 bytes (128 bits, the
+  truncation RFC 4868 uses for HMAC-SHA-256-128), so length extension does not apply and forging by
+  chance costs 2^-128 per try instead of 2^-48.  The header (sender, destination, key id, epoch,
+  counter, type) is inside the MAC.
+* **Freshness.** MAVLink 2 carries a 48-bit timestamp that must strictly increase per stream, so a
+  reordered packet is refused and a sender whose clock never advanced is stuck (pymavlink #961,
+  QGC #14375).  Here each sender has a 32-bit *boot epoch* and a 64-bit *counter* that increases by
+  one per datagram within the epoch; receivers keep an IPsec/WireGuard-style sliding bitmap of
+  ``REPLAY_WINDOW`` counters per sender, so reordering within the window is accepted, duplicates
+  and replays are refused, and no clock is needed.
+* **Restarts.** A receiver that follows epoch ``e`` of a sender accepts an authentic datagram of an
+  epoch ``e' > e`` (the sender rebooted: the window restarts) and refuses any ``e' < e``
+  (``StaleEpoch``).  :class:`EpochStore` derives a sender's epoch as
+  ``max(previous + 1, floor(unix_time))`` and persists it (write to a temporary file, fsync,
+  rename) *before* the first datagram is sent, so epochs strictly increase across reboots even when
+  the wall clock is wrong or set back; with a sane clock they also increase when the state file is
+  lost.
+* **State from bad packets.** As in MAVLink 2, nothing (window, epoch, peer address) is updated
+  unless the tag verified.
+
+Key file format: the key as 64 hex digits (32 bytes, optionally more: 32..64 bytes accepted) on
+one line, optionally followed by whitespace and a key id ``0..255`` (default 1).  The file must be
+readable by its owner only (mode ``0o600`` or stricter); :func:`load_key` refuses group- or
+world-accessible files with a :class:`~freesn_agent.errors.ConfigError` naming the path and mode.
+"""
+
+from __future__ import annotations
+
+import hmac
+import math
+import os
+import secrets
+import stat
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from freesn_agent.errors import ConfigError
+
+from .errors import BadTag, Replay, StaleEpoch, UnknownKey
+
+#: bytes of HMAC-SHA256 kept (truncated from 32); 128-bit forgery resistance
+TAG_LEN = 16
+#: key length bounds in bytes (HMAC-SHA256 keys shorter than the 32-byte output weaken it)
+KEY_MIN_LEN = 32
+KEY_MAX_LEN = 64
+#: counters tracked behind the highest seen one (WireGuard keeps 2,048 - 64; IPsec 32..1024)
+REPLAY_WINDOW = 1024
+#: largest epoch and counter values on the wire
+EPOCH_MAX = 0xFFFF_FFFF
+COUNTER_MAX = 0xFFFF_FFFF_FFFF_FFFF
+
+
+@dataclass(frozen=True, slots=True)
+class SwarmKey:
+    """A shared swarm key: ``secret`` (32..64 bytes) and its one-byte ``key_id`` (0..255)."""
+
+    secret: bytes = field(repr=False)
+    key_id: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.secret, bytes) or not KEY_MIN_LEN <= len(self.secret) <= KEY_MAX_LEN:
+            raise ValueError(f"swarm key must be {KEY_MIN_LEN}..{KEY_MAX_LEN} bytes")
+        if type(self.key_id) is not int or not 0 <= self.key_id <= 255:
+            raise ValueError("key_id must be an int in 0..255")
+
+    def tag(self, data: bytes | memoryview) -> bytes:
+        """The ``TAG_LEN``-byte tag of ``data``: HMAC-SHA256(secret, data)[:16]."""
+        return hmac.digest(self.secret, data, "sha256")[:TAG_LEN]
+
+    def fingerprint(self) -> str:
+        """A short, non-secret identifier of the key (for logs): HMAC of a fixed label, 8 hex."""
+        return hmac.digest(self.secret, b"freesn key fingerprint", "sha256")[:4].hex()
+
+
+class KeyRing:
+    """The keys a receiver accepts, by key id; the first key given is used for sending.
+
+    Holding two keys lets a swarm rotate its key without a flag day: receivers accept both, then
+    senders switch, then the old key is dropped.
+    """
+
+    __slots__ = ("_by_id", "send_key")
+
+    def __init__(self, send_key: SwarmKey, *others: SwarmKey) -> None:
+        self.send_key = send_key
+        self._by_id: dict[int, SwarmKey] = {send_key.key_id: send_key}
+        for k in others:
+            if k.key_id in self._by_id:
+                raise ValueError(f"two keys with key_id {k.key_id}")
+            self._by_id[k.key_id] = k
+
+    def get(self, key_id: int) -> SwarmKey:
+        """The key with ``key_id``; raises :class:`UnknownKey` if there is none."""
+        try:
+            return self._by_id[key_id]
+        except KeyError:
+            raise UnknownKey(f"no key with id {key_id}") from None
+
+    def verify(self, key_id: int, signed: bytes | memoryview, tag: bytes | memoryview) -> None:
+        """Raise :class:`BadTag` unless ``tag`` is the tag of ``signed`` under ``key_id``."""
+        if not hmac.compare_digest(self.get(key_id).tag(signed), tag):
+            raise BadTag("HMAC tag does not verify")
+
+
+def as_keyring(key: SwarmKey | KeyRing) -> KeyRing:
+    return key if isinstance(key, KeyRing) else KeyRing(key)
+
+
+# --------------------------------------------------------------------------- key files
+
+
+def _check_private(path: Path) -> None:
+    st = path.stat()
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"swarm key file {path}: not a regular file")
+    mode = stat.S_IMODE(st.st_mode)
+    if mode & 0o077:
+        raise ConfigError(
+            f"swarm key file {path}: mode {mode:04o} lets group/others access it; "
+            f"it must be readable by its owner only (chmod 600 {path})"
+        )
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        raise ConfigError(
+            f"swarm key file {path}: owned by uid {st.st_uid}, not by this user ({os.getuid()})"
+        )
+
+
+def load_key(path: str | os.PathLike[str]) -> SwarmKey:
+    """Read a swarm key file (format in the module docstring).
+
+    Raises :class:`~freesn_agent.errors.ConfigError` naming the file if it is missing, not
+    owner-only (any group/other permission bit set, or owned by another user) or malformed.
+    """
+    p = Path(path)
+    try:
+        _check_private(p)
+        text = p.read_text(encoding="ascii")
+    except FileNotFoundError:
+        raise ConfigError(f"swarm key file {p}: does not exist (create one with "
+                          f"'python -m protocol.signing {p}')") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"swarm key file {p}: cannot be read ({exc})") from None
+    words = text.split()
+    if not 1 <= len(words) <= 2:
+        raise ConfigError(f"swarm key file {p}: expected '<hex key> [key id]' on one line")
+    try:
+        secret = bytes.fromhex(words[0])
+    except ValueError:
+        raise ConfigError(f"swarm key file {p}: key is not hexadecimal") from None
+    if not KEY_MIN_LEN <= len(secret) <= KEY_MAX_LEN:
+        raise ConfigError(
+            f"swarm key file {p}: key is {len(secret)} bytes, need {KEY_MIN_LEN}..{KEY_MAX_LEN}"
+        )
+    key_id = 1
+    if len(words) == 2:
+        if not words[1].isdigit() or not 0 <= int(words[1]) <= 255:
+            raise ConfigError(f"swarm key file {p}: key id must be an integer 0..255")
+        key_id = int(words[1])
+    return SwarmKey(secret, key_id)
+
+
+def generate_key_file(
+    path: str | os.PathLike[str], *, key_id: int = 1, overwrite: bool = False
+) -> SwarmKey:
+    """Create a new random 32-byte key file at ``path`` with mode 0o600 and return the key.
+
+    The file is created with ``O_EXCL`` and mode 0o600 from the start (never briefly readable by
+    others); refuses to replace an existing file unless ``overwrite``.
+    """
+    key = SwarmKey(secrets.token_bytes(32), key_id)
+    p = Path(path)
+    if overwrite:
+        p.unlink(missing_ok=True)
+    try:
+        fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        raise ConfigError(f"swarm key file {p}: already exists (refusing to overwrite)") from None
+    with os.fdopen(fd, "w", encoding="ascii") as f:
+        f.write(f"{key.secret.hex()} {key_id}\n")
+    os.chmod(p, 0o600)  # in case the umask or an existing ACL widened it
+    return key
+
+
+# --------------------------------------------------------------------------- epochs
+
+
+class EpochStore:
+    """Derives and persists a sender's boot epoch (see the module docstring).
+
+    ``EpochStore(path).next_epoch()`` returns ``max(previous + 1, floor(unix_time))`` and writes it
+    back atomically before returning; call it once per process start, before the first datagram.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+
+    def previous(self) -> int | None:
+        """The last persisted epoch, or ``None`` if the file does not exist."""
+        try:
+            text = self.path.read_text(encoding="ascii").strip()
+        except FileNotFoundError:
+            return None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"epoch file {self.path}: cannot be read ({exc})") from None
+        if not text.isdigit() or int(text) > EPOCH_MAX:
+            raise ConfigError(f"epoch file {self.path}: expected one integer 0..{EPOCH_MAX}")
+        return int(text)
+
+    def next_epoch(self, now_unix: float | None = None) -> int:
+        """Allocate the epoch for this boot and persist it (fsync + rename) before returning."""
+        prev = self.previous()
+        wall = math.floor(time.time() if now_unix is None else now_unix)
+        epoch = wall if prev is None else max(prev + 1, wall)
+        if epoch > EPOCH_MAX:
+            raise ConfigError(f"epoch file {self.path}: epoch space exhausted ({epoch})")
+        tmp = self.path.with_name(self.path.name + ".tmp")
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w", encoding="ascii") as f:
+            f.write(f"{epoch}\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+        try:  # make the rename durable too
+            dfd = os.open(self.path.parent, os.O_RDONLY)
+        except OSError:
+            return epoch
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+        return epoch
+
+
+def wall_clock_epoch(now_unix: float | None = None) -> int:
+    """An epoch from the wall clock alone (no persistence): ``floor(unix_time)``.
+
+    Weaker than :class:`EpochStore`: a sender restarted within the same second, or with its
+    clock set back, gets an epoch its peers refuse as stale.  Fine for tests and the fake swarm.
+    """
+    return math.floor(time.time() if now_unix is None else now_unix) & EPOCH_MAX
+
+
+# --------------------------------------------------------------------------- replay window
+
+
+class ReplayWindow:
+    """Sliding-bitmap anti-replay state for one sender (RFC 6479 / WireGuard style).
+
+    ``top`` is the highest counter accepted in ``epoch``; bit ``i`` of ``bits`` is set when
+    counter ``top - i`` was accepted.  Counters more than ``size - 1`` behind ``top`` are refused.
+    """
+
+    __slots__ = ("bits", "epoch", "size", "top")
+
+    def __init__(self, epoch: int, size: int = REPLAY_WINDOW) -> None:
+        if size < 1:
+            raise ValueError("replay window size must be >= 1")
+        self.epoch = epoch
+        self.size = size
+        self.top = -1
+        self.bits = 0
+
+    def check(self, epoch: int, counter: int) -> bool:
+        """Raise :class:`StaleEpoch` / :class:`Replay` if ``(epoch, counter)`` must be refused;
+        return ``True`` when it starts a newer epoch (a restarted sender).  Does not record."""
+        if epoch != self.epoch:
+            if epoch < self.epoch:
+                raise StaleEpoch(f"epoch {epoch} older than current {self.epoch}")
+            return True
+        if counter > self.top:
+            return False
+        back = self.top - counter
+        if back >= self.size:
+            raise Replay(f"counter {counter} behind the window (top {self.top})")
+        if (self.bits >> back) & 1:
+            raise Replay(f"counter {counter} already seen")
+        return False
+
+    def accept(self, epoch: int, counter: int) -> None:
+        """Record ``(epoch, counter)`` as seen; call only after :meth:`check` passed and the tag
+        verified."""
+        if epoch != self.epoch:
+            self.epoch = epoch
+            self.top = -1
+            self.bits = 0
+        if counter > self.top:
+            shift = counter - self.top
+            self.bits = ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size \
+                else 1
+            self.top = counter
+        else:
+            self.bits |= 1 << (self.top - counter)
+
+
+def epochs_from(mapping: Mapping[int, int]) -> dict[int, ReplayWindow]:
+    """Replay windows seeded from ``{packed module id: epoch}`` (a persisted peer table): any
+    later datagram of an older epoch from those senders is refused."""
+    return {k: ReplayWindow(v) for k, v in mapping.items()}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m protocol.signing PATH [KEY_ID]``: write a new owner-only swarm key file."""
+    import sys
+
+    args = sys.argv[1:] if argv is None else argv
+    if not 1 <= len(args) <= 2:
+        print("usage: python -m protocol.signing PATH [KEY_ID]", file=sys.stderr)
+        return 2
+    try:
+        key = generate_key_file(args[0], key_id=int(args[1]) if len(args) == 2 else 1)
+    except (ConfigError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args[0]} (key id {key.key_id}, fingerprint {key.fingerprint()})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
