@@ -22,7 +22,7 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from .faults import FaultConfig, FaultModel, FaultyTransport
 from .link import Addr, Event, Link, Received
@@ -61,7 +61,8 @@ class Endpoint(asyncio.DatagramProtocol):
     # ------------------------------------------------------------ DatagramProtocol
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.DatagramTransport)
+        # CPython 3.11's selector datagram transport does not subclass DatagramTransport
+        transport = cast(asyncio.DatagramTransport, transport)
         self._loop = asyncio.get_running_loop()
         self._closed = self._loop.create_future()
         self._transport = (
@@ -111,8 +112,9 @@ class Endpoint(asyncio.DatagramProtocol):
         self._service()
         return m
 
-    def ack(self, received: Received, status: AckStatus = AckStatus.OK,
-            detail: str = "") -> CommandAck:
+    def ack(
+        self, received: Received, status: AckStatus = AckStatus.OK, detail: str = ""
+    ) -> CommandAck:
         a = self.link.ack(received, status, detail)
         self._service()
         return a
@@ -217,8 +219,9 @@ async def open_endpoint(
     """
     loop = asyncio.get_running_loop()
     _, proto = await loop.create_datagram_endpoint(
-        lambda: Endpoint(link, clock=clock, on_event=on_event, faults=faults,
-                         queue_size=queue_size),
+        lambda: Endpoint(
+            link, clock=clock, on_event=on_event, faults=faults, queue_size=queue_size
+        ),
         local_addr=local_addr,
     )
     return proto

@@ -124,12 +124,18 @@ def encode(
             f"snapshot_chunks) or send fewer elements"
         )
     if key is None:
-        raw: bytes = HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0, src.packed, dst.packed, epoch,
-                                 counter) + payload
+        raw: bytes = (
+            HEADER.pack(MAGIC, VERSION, msg.TYPE, 0, 0, src.packed, dst.packed, epoch, counter)
+            + payload
+        )
         return raw
     sk = key.send_key if isinstance(key, KeyRing) else key
-    head = HEADER.pack(MAGIC, VERSION, msg.TYPE, sk.key_id, FLAG_SIGNED, src.packed,
-                       dst.packed, epoch, counter) + payload
+    head = (
+        HEADER.pack(
+            MAGIC, VERSION, msg.TYPE, sk.key_id, FLAG_SIGNED, src.packed, dst.packed, epoch, counter
+        )
+        + payload
+    )
     out: bytes = head + sk.tag(head)
     return out
 
@@ -160,8 +166,19 @@ def parse_frame(data: bytes | bytearray | memoryview) -> Frame:
     if n < OVERHEAD + 1:
         raise Truncated(f"{n} bytes, shorter than header + tag + 1-byte payload")
     end = n - TAG_LEN
-    return Frame(version, mtype, key_id, flags, src, dst, epoch, counter, mv[:end],
-                 mv[HEADER_LEN:end], mv[end:])
+    return Frame(
+        version,
+        mtype,
+        key_id,
+        flags,
+        src,
+        dst,
+        epoch,
+        counter,
+        mv[:end],
+        mv[HEADER_LEN:end],
+        mv[end:],
+    )
 
 
 def decode_payload(mtype: int, payload: bytes | memoryview) -> Message:
@@ -241,7 +258,10 @@ def snapshot_chunks(
     cur: tuple[list[ModuleState], list[TopologyEdge], list[PoseRecord]] = ([], [], [])
     size = base
     records: list[tuple[int, ModuleState | TopologyEdge | PoseRecord]] = [
-        *((0, m) for m in modules), *((1, e) for e in edges), *((2, p) for p in poses)]
+        *((0, m) for m in modules),
+        *((1, e) for e in edges),
+        *((2, p) for p in poses),
+    ]
     for which, rec in records:
         n = len(_packer.pack(rec.to_wire()))
         if n > budget - base:
@@ -257,7 +277,6 @@ def snapshot_chunks(
     chunks.append(cur)
     count = len(chunks)
     return [
-        StateSnapshot(query_id, snapshot_id, i, count, stamp_ns, root, tuple(m), tuple(e),
-                      tuple(p))
+        StateSnapshot(query_id, snapshot_id, i, count, stamp_ns, root, tuple(m), tuple(e), tuple(p))
         for i, (m, e, p) in enumerate(chunks)
     ]

@@ -53,8 +53,14 @@ class Example:
     counter: int
 
     def datagram(self) -> bytes:
-        return encode(self.message, src=self.src, dst=self.dst, epoch=self.epoch,
-                      counter=self.counter, key=TEST_KEY)
+        return encode(
+            self.message,
+            src=self.src,
+            dst=self.dst,
+            epoch=self.epoch,
+            counter=self.counter,
+            key=TEST_KEY,
+        )
 
 
 def f32(x: float) -> float:
@@ -72,7 +78,10 @@ EXAMPLES: tuple[Example, ...] = (
     Example(
         "heartbeat",
         Heartbeat(12.5, Health(HealthStatus.OK, 0, 100.0, 12.5, 0, "")),
-        NODE1, COORD, 1765000000, 41,
+        NODE1,
+        COORD,
+        1765000000,
+        41,
     ),
     Example(
         "node_report",
@@ -86,7 +95,10 @@ EXAMPLES: tuple[Example, ...] = (
                 Track(8, (0.0, 0.0, -1.0), 0.5, None, None, IdSource.NONE, True),
             ),
         ),
-        NODE1, COORD, 1765000000, 42,
+        NODE1,
+        COORD,
+        1765000000,
+        42,
     ),
     Example(
         "strut_report",
@@ -100,7 +112,10 @@ EXAMPLES: tuple[Example, ...] = (
             attached=(NODE1, None),
             wheel_speed=(0.0, 0.0, 1.5, -1.5),
         ),
-        STRUT3, COORD, 1765000100, 9,
+        STRUT3,
+        COORD,
+        1765000100,
+        9,
     ),
     Example(
         "identify_request",
@@ -115,17 +130,26 @@ EXAMPLES: tuple[Example, ...] = (
             bit_rate_hz=2.0,
             frame_bits=12,
         ),
-        COORD, ModuleId.broadcast(ModuleKind.STRUT), 1765000200, 1000,
+        COORD,
+        ModuleId.broadcast(ModuleKind.STRUT),
+        1765000200,
+        1000,
     ),
     Example(
         "vehicle_target",
         VehicleTarget(5, Side.UPPER, (0.0, f32(0.6), f32(0.8)), 1.5, TargetFrame.H),
-        COORD, STRUT3, 1765000200, 1001,
+        COORD,
+        STRUT3,
+        1765000200,
+        1001,
     ),
     Example(
         "command_ack",
         CommandAck(5, AckStatus.OK, ""),
-        STRUT3, COORD, 1765000100, 10,
+        STRUT3,
+        COORD,
+        1765000100,
+        10,
     ),
     Example(
         "state_snapshot",
@@ -146,7 +170,10 @@ EXAMPLES: tuple[Example, ...] = (
                 PoseRecord(STRUT3, (0.0, 0.0625, 0.078125), (0.5, 0.5, 0.5, 0.5)),
             ),
         ),
-        COORD, ModuleId.client(1), 1765000200, 1002,
+        COORD,
+        ModuleId.client(1),
+        1765000200,
+        1002,
     ),
 )
 

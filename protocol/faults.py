@@ -46,8 +46,14 @@ class FaultConfig:
     def from_loss(cls, loss: float, seed: int = 0) -> FaultConfig:
         """The ``--loss P`` profile: drop P, duplicate P/2, reorder P/2 (held 30 ms), 1 ms
         latency with 2 ms jitter."""
-        return cls(drop=loss, duplicate=loss / 2, reorder=loss / 2, delay_s=0.001,
-                   jitter_s=0.002, seed=seed)
+        return cls(
+            drop=loss,
+            duplicate=loss / 2,
+            reorder=loss / 2,
+            delay_s=0.001,
+            jitter_s=0.002,
+            seed=seed,
+        )
 
     @property
     def active(self) -> bool:
@@ -100,8 +106,9 @@ class FaultyTransport:
     """An ``asyncio.DatagramTransport`` look-alike that passes ``sendto`` through a
     :class:`FaultModel`.  Delayed copies still pending when the transport closes are discarded."""
 
-    def __init__(self, inner: asyncio.DatagramTransport, model: FaultModel,
-                 loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(
+        self, inner: asyncio.DatagramTransport, model: FaultModel, loop: asyncio.AbstractEventLoop
+    ) -> None:
         self.inner = inner
         self.model = model
         self._loop = loop
@@ -114,8 +121,9 @@ class FaultyTransport:
                 self._send_now(data, addr)
             else:
                 self._next += 1
-                self._handles[self._next] = self._loop.call_later(d, self._fire, self._next,
-                                                                  data, addr)
+                self._handles[self._next] = self._loop.call_later(
+                    d, self._fire, self._next, data, addr
+                )
 
     def _fire(self, key: int, data: bytes, addr: Addr | None) -> None:
         self._handles.pop(key, None)

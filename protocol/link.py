@@ -70,16 +70,21 @@ class LinkConfig:
     replay_window: int = REPLAY_WINDOW
 
     def __post_init__(self) -> None:
-        for name in ("heartbeat_interval_s", "peer_timeout_s", "command_rto_s",
-                     "command_rto_max_s"):
+        for name in (
+            "heartbeat_interval_s",
+            "peer_timeout_s",
+            "command_rto_s",
+            "command_rto_max_s",
+        ):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"LinkConfig.{name} must be a positive number, got {v!r}")
         if self.command_backoff < 1.0:
             raise ValueError("LinkConfig.command_backoff must be >= 1")
         if self.command_max_tries < 1 or self.ack_cache_per_peer < 1 or self.replay_window < 1:
-            raise ValueError("LinkConfig: command_max_tries, ack_cache_per_peer and "
-                             "replay_window must be >= 1")
+            raise ValueError(
+                "LinkConfig: command_max_tries, ack_cache_per_peer and replay_window must be >= 1"
+            )
 
 
 # --------------------------------------------------------------------------- events
@@ -248,8 +253,9 @@ class Link:
     # ------------------------------------------------------------------ sending
 
     def _emit(self, msg: Message, addr: Addr, dst: ModuleId) -> None:
-        data = encode(msg, src=self.me, dst=dst, epoch=self.epoch, counter=self._counter,
-                      key=self._keys)
+        data = encode(
+            msg, src=self.me, dst=dst, epoch=self.epoch, counter=self._counter, key=self._keys
+        )
         self._counter += 1
         self._outbox.append((data, addr))
 
@@ -283,8 +289,9 @@ class Link:
             raise LookupError(f"no known address for {dst}")
         return self.send(msg, addr, dst)
 
-    def ack(self, received: Received, status: AckStatus = AckStatus.OK,
-            detail: str = "") -> CommandAck:
+    def ack(
+        self, received: Received, status: AckStatus = AckStatus.OK, detail: str = ""
+    ) -> CommandAck:
         """Acknowledge a delivered command; duplicates of it will get this same ack."""
         cmd = received.message
         if not isinstance(cmd, Command):
@@ -372,8 +379,9 @@ class Link:
             self._emit(p.command, p.addr, p.dst)
             p.tries += 1
             self.stats.retransmits += 1
-            rto = min(cfg.command_rto_s * cfg.command_backoff ** (p.tries - 1),
-                      cfg.command_rto_max_s)
+            rto = min(
+                cfg.command_rto_s * cfg.command_backoff ** (p.tries - 1), cfg.command_rto_max_s
+            )
             p.deadline = now + rto
         for peer in self._peers.values():
             if peer.alive and now - peer.last_seen >= cfg.peer_timeout_s:
@@ -384,8 +392,9 @@ class Link:
 
     # ------------------------------------------------------------------ receiving
 
-    def receive_datagram(self, data: bytes | bytearray | memoryview, addr: Addr,
-                         now: float) -> list[Event]:
+    def receive_datagram(
+        self, data: bytes | bytearray | memoryview, addr: Addr, now: float
+    ) -> list[Event]:
         """Process one received datagram; never raises.  Anything refused is counted in
         ``stats.dropped[reason]`` and yields ``[]``."""
         st = self.stats
@@ -419,8 +428,18 @@ class Link:
             return []
         return self._accept(src, dst, addr, f.epoch, f.counter, msg, peer, restarted, now)
 
-    def _accept(self, src: ModuleId, dst: ModuleId, addr: Addr, epoch: int, counter: int,
-                msg: Message, peer: Peer | None, restarted: bool, now: float) -> list[Event]:
+    def _accept(
+        self,
+        src: ModuleId,
+        dst: ModuleId,
+        addr: Addr,
+        epoch: int,
+        counter: int,
+        msg: Message,
+        peer: Peer | None,
+        restarted: bool,
+        now: float,
+    ) -> list[Event]:
         st = self.stats
         events: list[Event] = []
         prev_epoch: int | None = None

@@ -299,8 +299,9 @@ def _flt(obj: object, name: str, v: object, lo: float = -math.inf, hi: float = m
     return v
 
 
-def _opt_flt(obj: object, name: str, v: object, lo: float = -math.inf,
-             hi: float = math.inf) -> float | None:
+def _opt_flt(
+    obj: object, name: str, v: object, lo: float = -math.inf, hi: float = math.inf
+) -> float | None:
     return None if v is None else _flt(obj, name, v, lo, hi)
 
 
@@ -325,8 +326,9 @@ def _unit(obj: object, name: str, v: object, n: int) -> tuple[float, ...]:
     for x in t:
         nn += x * x
     if not abs(nn - 1.0) <= 2 * UNIT_TOL:
-        raise InvalidField(f"{_where(obj, name)}: norm {math.sqrt(nn):.6f} is not 1 "
-                           f"(tolerance {UNIT_TOL})")
+        raise InvalidField(
+            f"{_where(obj, name)}: norm {math.sqrt(nn):.6f} is not 1 (tolerance {UNIT_TOL})"
+        )
     return t
 
 
@@ -480,8 +482,11 @@ class Hello(Message):
 
     def __post_init__(self) -> None:
         _str(self, "software", self.software, 64)
-        _set(self, "heartbeat_interval_s",
-             _flt(self, "heartbeat_interval_s", self.heartbeat_interval_s, 0.0, 3600.0))
+        _set(
+            self,
+            "heartbeat_interval_s",
+            _flt(self, "heartbeat_interval_s", self.heartbeat_interval_s, 0.0, 3600.0),
+        )
         _set(self, "capabilities", _uint(self, "capabilities", self.capabilities, U32))
         _bool(self, "reply", self.reply)
 
@@ -600,8 +605,9 @@ class Track(_TrackFields):
                 and abs(x * x + y * y + z * z - 1.0) <= 2 * UNIT_TOL
             ):
                 if strut_id is None and side is None and id_source == 0:
-                    return tuple.__new__(cls, (track_id, p_n, score, None, None, IdSource.NONE,
-                                               decoding))
+                    return tuple.__new__(
+                        cls, (track_id, p_n, score, None, None, IdSource.NONE, decoding)
+                    )
                 if (
                     type(strut_id) is int
                     and 0 <= strut_id <= NUM_MAX
@@ -610,8 +616,18 @@ class Track(_TrackFields):
                     and not isinstance(side, bool)
                     and not isinstance(id_source, bool)
                 ):
-                    return tuple.__new__(cls, (track_id, p_n, score, strut_id, _SIDES[side],
-                                               _ID_SOURCES[id_source], decoding))
+                    return tuple.__new__(
+                        cls,
+                        (
+                            track_id,
+                            p_n,
+                            score,
+                            strut_id,
+                            _SIDES[side],
+                            _ID_SOURCES[id_source],
+                            decoding,
+                        ),
+                    )
         sid = _opt_uint(cls, "strut_id", strut_id, NUM_MAX)
         sd = _opt_side(cls, "side", side)
         src = _enum(cls, "id_source", IdSource, id_source)
@@ -732,9 +748,16 @@ class StrutReport(Message):
         _set(self, "wheel_speed", _floats(self, "wheel_speed", self.wheel_speed, 4, 1e4))
 
     def to_wire(self) -> list[Any]:
-        return [self.stamp_ns, _pmid(self.ref_node), self.q_h_s, self.flags, self.magnet_height,
-                self.yaw_diff, [_pmid(self.attached[0]), _pmid(self.attached[1])],
-                self.wheel_speed]
+        return [
+            self.stamp_ns,
+            _pmid(self.ref_node),
+            self.q_h_s,
+            self.flags,
+            self.magnet_height,
+            self.yaw_diff,
+            [_pmid(self.attached[0]), _pmid(self.attached[1])],
+            self.wheel_speed,
+        ]
 
 
 # --------------------------------------------------------------------------- identification
@@ -778,9 +801,17 @@ class IdentifyRequest(Message):
             raise InvalidField("IdentifyRequest.frame_bits: at most 64")
 
     def to_wire(self) -> list[Any]:
-        return [self.request_id, self.node.packed, self.track_id, self.z_est_h,
-                self.tolerance_rad, self.sides, self.candidates, self.bit_rate_hz,
-                self.frame_bits]
+        return [
+            self.request_id,
+            self.node.packed,
+            self.track_id,
+            self.z_est_h,
+            self.tolerance_rad,
+            self.sides,
+            self.candidates,
+            self.bit_rate_hz,
+            self.frame_bits,
+        ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -815,8 +846,15 @@ class BitStreamStart(Message):
         _set(self, "start_delay_s", _flt(self, "start_delay_s", self.start_delay_s, 0.0, 600.0))
 
     def to_wire(self) -> list[Any]:
-        return [self.request_id, int(self.side), self.bit_rate_hz, self.n_bits, self.frame,
-                self.repeats, self.start_delay_s]
+        return [
+            self.request_id,
+            int(self.side),
+            self.bit_rate_hz,
+            self.n_bits,
+            self.frame,
+            self.repeats,
+            self.start_delay_s,
+        ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -901,8 +939,7 @@ class WheelDrive(Command):
         _set(self, "duration_s", _flt(self, "duration_s", self.duration_s, 0.0, 60.0))
 
     def to_wire(self) -> list[Any]:
-        return [self.command_id, int(self.side), self.left_rad_s, self.right_rad_s,
-                self.duration_s]
+        return [self.command_id, int(self.side), self.left_rad_s, self.right_rad_s, self.duration_s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -926,8 +963,12 @@ class AssignTrack(Command):
             raise InvalidField("AssignTrack: strut_id and side must be both set or both None")
 
     def to_wire(self) -> list[Any]:
-        return [self.command_id, self.track_id, self.strut_id,
-                None if self.side is None else int(self.side)]
+        return [
+            self.command_id,
+            self.track_id,
+            self.strut_id,
+            None if self.side is None else int(self.side),
+        ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -1081,8 +1122,14 @@ class TopologyEdge(_TopologyEdgeFields):
         )
 
     def to_wire(self) -> list[Any]:
-        return [self.strut_id, _pmid(self.lower), _pmid(self.upper), self.lower_track,
-                self.upper_track, self.source]
+        return [
+            self.strut_id,
+            _pmid(self.lower),
+            _pmid(self.upper),
+            self.lower_track,
+            self.upper_track,
+            self.source,
+        ]
 
 
 class _PoseRecordFields(NamedTuple):
@@ -1141,9 +1188,17 @@ class StateSnapshot(Message):
         _set(self, "poses", _items(self, "poses", self.poses, PoseRecord, MAX_LIST))
 
     def to_wire(self) -> list[Any]:
-        return [self.query_id, self.snapshot_id, self.chunk, self.chunk_count, self.stamp_ns,
-                _pmid(self.root), [m.to_wire() for m in self.modules],
-                [e.to_wire() for e in self.edges], [p.to_wire() for p in self.poses]]
+        return [
+            self.query_id,
+            self.snapshot_id,
+            self.chunk,
+            self.chunk_count,
+            self.stamp_ns,
+            _pmid(self.root),
+            [m.to_wire() for m in self.modules],
+            [e.to_wire() for e in self.edges],
+            [p.to_wire() for p in self.poses],
+        ]
 
 
 @dataclass(frozen=True, slots=True)
@@ -1170,7 +1225,23 @@ class ErrorReport(Message):
 #: type byte -> class; every message of protocol version 1
 MESSAGE_TYPES: dict[int, type[Message]] = {
     c.TYPE: c
-    for c in (Hello, Heartbeat, NodeReport, StrutReport, IdentifyRequest, BitStreamStart,
-              BitStreamStop, VehicleTarget, MagnetHeight, WheelDrive, AssignTrack, AttachSide,
-              StopAll, CommandAck, StatusQuery, StateSnapshot, ErrorReport)
+    for c in (
+        Hello,
+        Heartbeat,
+        NodeReport,
+        StrutReport,
+        IdentifyRequest,
+        BitStreamStart,
+        BitStreamStop,
+        VehicleTarget,
+        MagnetHeight,
+        WheelDrive,
+        AssignTrack,
+        AttachSide,
+        StopAll,
+        CommandAck,
+        StatusQuery,
+        StateSnapshot,
+        ErrorReport,
+    )
 }

@@ -143,8 +143,9 @@ def load_key(path: str | os.PathLike[str]) -> SwarmKey:
         _check_private(p)
         text = p.read_text(encoding="ascii")
     except FileNotFoundError:
-        raise ConfigError(f"swarm key file {p}: does not exist (create one with "
-                          f"'python -m protocol.signing {p}')") from None
+        raise ConfigError(
+            f"swarm key file {p}: does not exist (create one with 'python -m protocol.signing {p}')"
+        ) from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"swarm key file {p}: cannot be read ({exc})") from None
     words = text.split()
@@ -292,8 +293,9 @@ class ReplayWindow:
             self.bits = 0
         if counter > self.top:
             shift = counter - self.top
-            self.bits = ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size \
-                else 1
+            self.bits = (
+                ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
+            )
             self.top = counter
         else:
             self.bits |= 1 << (self.top - counter)

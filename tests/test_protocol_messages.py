@@ -89,21 +89,42 @@ def _unit(rng: np.random.Generator, n: int = 3) -> tuple[float, ...]:
 def sample_messages(rng: np.random.Generator) -> list[Message]:
     """At least one instance of every message type, optional fields both set and unset."""
     tracks = tuple(
-        Track(i, _unit(rng), float(rng.uniform()), *((i + 1, Side(i % 2), IdSource.DECODED)
-                                                     if i % 2 else (None, None, IdSource.NONE)),
-              bool(i % 3 == 0))
+        Track(
+            i,
+            _unit(rng),
+            float(rng.uniform()),
+            *((i + 1, Side(i % 2), IdSource.DECODED) if i % 2 else (None, None, IdSource.NONE)),
+            bool(i % 3 == 0),
+        )
         for i in range(6)
     )
     msgs: list[Message] = [
         Hello("freesn-agent 0.1.0", 0.5, 0b1011, True),
         Hello("", 0.0),
-        Heartbeat(3600.25, Health(HealthStatus.DEGRADED, int(Fault.SENSOR | Fault.BUS), 99.5,
-                                  12.3, 17, "sensor 5 NACK")),
+        Heartbeat(
+            3600.25,
+            Health(
+                HealthStatus.DEGRADED,
+                int(Fault.SENSOR | Fault.BUS),
+                99.5,
+                12.3,
+                17,
+                "sensor 5 NACK",
+            ),
+        ),
         Heartbeat(0.0, Health()),
         NodeReport(2**63, _unit(rng, 4), (0.1, -0.2, 3.0), (1 << 42) - 1, tracks),
         NodeReport(0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0),
-        StrutReport(5, N1, _unit(rng, 4), 0b1010011, (0.01, -0.015), -3.1, (N1, ModuleId.node(2)),
-                    (1.0, -1.0, 0.5, 0.25)),
+        StrutReport(
+            5,
+            N1,
+            _unit(rng, 4),
+            0b1010011,
+            (0.01, -0.015),
+            -3.1,
+            (N1, ModuleId.node(2)),
+            (1.0, -1.0, 0.5, 0.25),
+        ),
         StrutReport(5, None, _unit(rng, 4), 0, (0.0, 0.0), None, (None, None), (0.0,) * 4),
         IdentifyRequest(2**32 - 1, N1, 65535, _unit(rng), math.pi, 3, (1, 2, 4094), 2.0, 12),
         IdentifyRequest(1, N1, 0, _unit(rng), 0.1, 1),
@@ -124,13 +145,24 @@ def sample_messages(rng: np.random.Generator) -> list[Message]:
         StatusQuery(11, 0, ()),
         StatusQuery(12, 5, (0, 3, 65535)),
         StateSnapshot(
-            11, 1, 0, 2, 123, N1,
-            (ModuleState(N1, True, 0.5, HealthStatus.OK, 0, 99),
-             ModuleState(S3, False, 12.0, HealthStatus.FAULT, int(Fault.IMU), 100)),
-            (TopologyEdge(3, N1, None, 4, None, EdgeSource.SEARCH),
-             TopologyEdge(4, None, ModuleId.node(2), None, 1, EdgeSource.RECOVERED)),
-            (PoseRecord(N1, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
-             PoseRecord(S3, (0.1, -0.2, 0.3), _unit(rng, 4))),
+            11,
+            1,
+            0,
+            2,
+            123,
+            N1,
+            (
+                ModuleState(N1, True, 0.5, HealthStatus.OK, 0, 99),
+                ModuleState(S3, False, 12.0, HealthStatus.FAULT, int(Fault.IMU), 100),
+            ),
+            (
+                TopologyEdge(3, N1, None, 4, None, EdgeSource.SEARCH),
+                TopologyEdge(4, None, ModuleId.node(2), None, 1, EdgeSource.RECOVERED),
+            ),
+            (
+                PoseRecord(N1, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+                PoseRecord(S3, (0.1, -0.2, 0.3), _unit(rng, 4)),
+            ),
         ),
         StateSnapshot(1, 1, 0, 1, 0, None),
         ErrorReport(ErrorCode.BAD_REQUEST, 0x40, 11, "no such snapshot"),
@@ -190,8 +222,7 @@ def test_spec_examples_decode() -> None:
     for ex in EXAMPLES:
         got = decode(blocks[ex.name], TEST_KEY)
         assert got.message == ex.message, ex.name
-        assert (got.src, got.dst, got.epoch, got.counter) == (ex.src, ex.dst, ex.epoch,
-                                                              ex.counter)
+        assert (got.src, got.dst, got.epoch, got.counter) == (ex.src, ex.dst, ex.epoch, ex.counter)
         assert ex.datagram() == blocks[ex.name], f"{ex.name}: SPEC is stale, regenerate it"
 
 
@@ -229,9 +260,16 @@ def test_decoder_accepts_float64_and_trailing_fields() -> None:
         (lambda: Track(1, (1.0, 0.0, 0.0), 0.5, 3, None), "Track"),
         (lambda: NodeReport(-1, (1.0, 0, 0, 0), (0.0, 0.0, 0.0), 0), "stamp_ns"),
         (lambda: NodeReport(0, (1.0, 0, 0, 0), (0.0, math.nan, 0.0), 0), "omega_n"),
-        (lambda: NodeReport(0, (1.0, 0, 0, 0), (0.0, 0.0, 0.0), 0,
-                            [Track(i, (1.0, 0.0, 0.0), 0.5) for i in range(MAX_TRACKS + 1)]),
-         "tracks"),
+        (
+            lambda: NodeReport(
+                0,
+                (1.0, 0, 0, 0),
+                (0.0, 0.0, 0.0),
+                0,
+                [Track(i, (1.0, 0.0, 0.0), 0.5) for i in range(MAX_TRACKS + 1)],
+            ),
+            "tracks",
+        ),
         (lambda: MagnetHeight(1, 2, 0.0), "side"),  # type: ignore[arg-type]
         (lambda: MagnetHeight(1, Side.LOWER, math.inf), "height_m"),
         (lambda: Hello("x" * 65, 0.5), "software"),
@@ -273,10 +311,17 @@ def test_module_ids() -> None:
 
 def test_oversize_refused_at_encode_with_clear_error() -> None:
     big = StateSnapshot(
-        1, 1, 0, 1, 0, N1, (),
+        1,
+        1,
+        0,
+        1,
+        0,
+        N1,
         (),
-        tuple(PoseRecord(ModuleId.strut(i), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0))
-              for i in range(40)),
+        (),
+        tuple(
+            PoseRecord(ModuleId.strut(i), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0)) for i in range(40)
+        ),
     )
     with pytest.raises(MessageTooLarge, match=r"StateSnapshot encodes to \d+ bytes.*1200"):
         encode(big, src=C0, dst=ModuleId.client(1), epoch=1, counter=1, key=TEST_KEY)
@@ -286,19 +331,33 @@ def test_oversize_refused_at_encode_with_clear_error() -> None:
 
 def test_snapshot_chunking_fits_and_reassembles(rng: np.random.Generator) -> None:
     n = 100
-    modules = [ModuleState(ModuleId(ModuleKind(i % 2), i), bool(i % 3), float(i), 0, i, 2**32 - 1)
-               for i in range(n)]
-    edges = [TopologyEdge(i, ModuleId.node(i), ModuleId.node(i + 1), 65535, 65535,
-                          EdgeSource.DECODED) for i in range(n)]
-    poses = [PoseRecord(ModuleId.strut(i), tuple(rng.uniform(-50, 50, 3)), _unit(rng, 4))
-             for i in range(n)]
-    chunks = snapshot_chunks(query_id=2**32 - 1, snapshot_id=2**32 - 1, stamp_ns=2**64 - 1,
-                             root=N1, modules=modules, edges=edges, poses=poses)
+    modules = [
+        ModuleState(ModuleId(ModuleKind(i % 2), i), bool(i % 3), float(i), 0, i, 2**32 - 1)
+        for i in range(n)
+    ]
+    edges = [
+        TopologyEdge(i, ModuleId.node(i), ModuleId.node(i + 1), 65535, 65535, EdgeSource.DECODED)
+        for i in range(n)
+    ]
+    poses = [
+        PoseRecord(ModuleId.strut(i), tuple(rng.uniform(-50, 50, 3)), _unit(rng, 4))
+        for i in range(n)
+    ]
+    chunks = snapshot_chunks(
+        query_id=2**32 - 1,
+        snapshot_id=2**32 - 1,
+        stamp_ns=2**64 - 1,
+        root=N1,
+        modules=modules,
+        edges=edges,
+        poses=poses,
+    )
     assert 4 <= len(chunks) <= 10
     got_m, got_e, got_p = [], [], []
     for c in chunks:
-        d = encode(c, src=C0, dst=ModuleId.client(1), epoch=2**32 - 1, counter=2**64 - 1,
-                   key=TEST_KEY)
+        d = encode(
+            c, src=C0, dst=ModuleId.client(1), epoch=2**32 - 1, counter=2**64 - 1, key=TEST_KEY
+        )
         assert len(d) <= MAX_DATAGRAM
         m = decode(d, TEST_KEY).message
         assert isinstance(m, StateSnapshot) and m.chunk_count == len(chunks)
