@@ -2,6 +2,7 @@
 
 Each scenario runs 300 steps of 20 ms with random wheel commands within Table I's limits,
 redrawn every 25 steps; reported with the worst closure residual and the mean RMS slip speed.
+``steps_per_cpu_s`` divides by this process's CPU time (the machine's two cores are shared).
 ``tetrahedron-free`` is the tetrahedron held at node 1 only (the whole structure turns).
 """
 
@@ -23,7 +24,7 @@ def _run(w: World, seed: int) -> dict[str, float]:
     rng = np.random.default_rng(seed)
     lim = w.spec.wheel_speed_max
     worst, slip = 0.0, 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(STEPS):
         if k % 25 == 0:
             for s in w.strut_ids:
@@ -32,9 +33,10 @@ def _run(w: World, seed: int) -> dict[str, float]:
         r = w.step(DT)
         worst = max(worst, r.closure_residual)
         slip += r.slip_speed_rms / STEPS
-    el = time.perf_counter() - t0
+    el, cpu = time.perf_counter() - t0, time.process_time() - c0
     return {
         "steps_per_s": round(STEPS / el, 1),
+        "steps_per_cpu_s": round(STEPS / cpu, 1),
         "max_closure_residual_m": float(f"{worst:.3e}"),
         "mean_slip_speed_m_s": round(slip, 5),
     }

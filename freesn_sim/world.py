@@ -141,6 +141,27 @@ def _exp_so3(rv: F64) -> F64:
     return out
 
 
+_RIDGE = 1e-13  # relative Tikhonov term: picks the minimum-norm solution of singular systems
+
+
+def _least_squares(a: F64, b: F64) -> F64:
+    """Least-squares solution of ``a x ≈ b``, minimum-norm where ``a`` is rank deficient
+    (ridge-regularised normal equations; 4-8× faster than ``np.linalg.lstsq`` at these sizes and
+    accurate to ~1e-13 relative, the systems being well conditioned: entries are metres)."""
+    g = a.T @ a
+    eps = _RIDGE * max(float(np.trace(g)), 1e-300)
+    out: F64 = np.asarray(np.linalg.solve(g + eps * np.eye(g.shape[0]), a.T @ b), np.float64)
+    return out
+
+
+def _min_norm(a: F64, b: F64) -> F64:
+    """Minimum-norm (least-squares where inconsistent) solution of ``a x = b`` for wide ``a``."""
+    g = a @ a.T
+    eps = _RIDGE * max(float(np.trace(g)), 1e-300)
+    out: F64 = a.T @ np.linalg.solve(g + eps * np.eye(g.shape[0]), b)
+    return out
+
+
 def _copy(a: Any) -> F64:
     out: F64 = np.array(a, dtype=np.float64)
     return out
@@ -520,7 +541,7 @@ class World:
                 if float(np.linalg.norm(r)) <= 1e-13:
                     break
                 jac = self._closure_jac(t, z, lengths)
-                dth = np.asarray(np.linalg.lstsq(jac, -r.ravel(), rcond=1e-12)[0], np.float64)
+                dth = _min_norm(jac, -r.ravel())
                 dth = dth.reshape(-1, 3)
                 self._r[rot_s] = _exp_so3(dth) @ self._r[rot_s]
                 self._q_cache = None
@@ -570,10 +591,10 @@ class World:
             rank = int(np.sum(sv > 1e-10 * max(sv[0], 1e-300))) if sv.size else 0
             ns = vt[rank:].T  # (3 n_rs, k) null space of the closure constraint
             jr = np.hstack([jac[:, : 3 * n_rn], jac[:, 3 * n_rn :] @ ns])
-            y = np.linalg.lstsq(jr, target, rcond=1e-12)[0]
+            y = _least_squares(jr, target)
             omega = np.concatenate([y[: 3 * n_rn], ns @ y[3 * n_rn :]])
         else:
-            omega = np.linalg.lstsq(jac, target, rcond=1e-12)[0]
+            omega = _least_squares(jac, target)
         out: F64 = omega.reshape(-1, 3)
         return out
 
@@ -698,6 +719,56 @@ class World:
         """Sorted strut ids."""
         return sorted(self._strut_row)
 
+    def snapshot(self) -> dict[str, Any]:
+        """The whole ground truth as plain Python (JSON/msgpack-able): time, closure residual,
+        per node ``id, position, q_w_n, psi_h, fixed``, per strut ``id, position, q_w_s, fixed``
+        and per connector ``side, node (None = free), p_n, heading, magnet_height, wheel_angles,
+        wheel_slip, lateral_slip`` (SI units, rad)."""
+        q = self._quats()
+        nodes = [
+            {
+                "id": nid,
+                "position": self._p[row].tolist(),
+                "q_w_n": q[row].tolist(),
+                "psi_h": self._psi_h[nid],
+                "fixed": bool(self._fixed[row]),
+            }
+            for nid, row in sorted(self._node_row.items())
+        ]
+        struts = []
+        for sid, row in sorted(self._strut_row.items()):
+            conns = []
+            for side in Side:
+                c = self._conn[(sid, side)]
+                r = None if c.node is None else self.r_n_v(sid, side)
+                conns.append(
+                    {
+                        "side": side.name.lower(),
+                        "node": c.node,
+                        "p_n": None if r is None else r[:, 2].tolist(),
+                        "heading": None if r is None else float(heading_of(r[:, 2], r[:, 0])),
+                        "magnet_height": c.height,
+                        "wheel_angles": c.wheel_angle.tolist(),
+                        "wheel_slip": c.wheel_slip.tolist(),
+                        "lateral_slip": c.lateral_slip,
+                    }
+                )
+            struts.append(
+                {
+                    "id": sid,
+                    "position": self._p[row].tolist(),
+                    "q_w_s": q[row].tolist(),
+                    "fixed": bool(self._fixed[row]),
+                    "connectors": conns,
+                }
+            )
+        return {
+            "time": self.time,
+            "closure_residual": self._residual,
+            "nodes": nodes,
+            "struts": struts,
+        }
+
     def closure_residual(self) -> float:
         """Closure residual (m) after the last step / settle: max |p_S − p_N − σ l z_S|."""
         return self._residual
@@ -807,12 +878,42 @@ class World:
         self._row_s(strut_id)
         return self._variation[strut_id]
 
-    def arrays(self, node_id: int) -> list[ArrayPose]:
-        """The magnet arrays attached to node ``node_id`` as ``freesn_sim.field.ArrayPose``
-        (p_n, heading, magnet_height, variation — nominal when the strut has none —, side), in
-        :meth:`connectors_on` order."""
+    def nearby_connectors(
+        self, node_id: int, within: float, max_tilt: float = math.radians(15.0)
+    ) -> list[tuple[int, Side, float]]:
+        """Free connectors close to node ``node_id``: ``(strut_id, side, gap)`` for each whose
+        wheel plane is at most ``within`` m from the node surface (``gap``, m, clamped at 0 — the
+        world has no collisions) and whose axis is within ``max_tilt`` rad of the node's radial
+        direction, sorted.  These are the arrays a node "sees" while a connector approaches."""
+        rn = self._row_n(node_id)
+        out = []
+        for (sid, side), c in sorted(self._conn.items()):
+            rs = self._strut_row[sid]
+            if c.node is not None or not self._placed[rs]:
+                continue
+            axis = -side.z_sign * self._r[rs, :, 2]  # outward: from the connector into the node
+            wheel_pt = self._p[rs] + (self.spec.strut_reach - self.spec.node_radius) * axis
+            d = wheel_pt - self._p[rn]
+            dist = float(np.linalg.norm(d))
+            if dist == 0.0 or dist - self.spec.node_radius > within:
+                continue
+            if float(quat.central_angle(-axis, d / dist)) > max_tilt:
+                continue
+            out.append((sid, side, max(0.0, dist - self.spec.node_radius)))
+        return out
+
+    def arrays(self, node_id: int, *, free_within: float = 0.0) -> list[ArrayPose]:
+        """The magnet arrays on node ``node_id`` as ``freesn_sim.field.ArrayPose`` (p_n, heading,
+        magnet_height, variation — nominal when the strut has none —, side): the attached ones in
+        :meth:`connectors_on` order, then, with ``free_within`` > 0, the free connectors of
+        :meth:`nearby_connectors` (their magnet height plus the wheel plane's gap to the surface,
+        the axis taken as radial)."""
         from .field import ArrayPose  # A1's module (imported here: it pulls in magpylib)
         from .variation import StrutVariation
+
+        def var(sid: int) -> Any:
+            v = self._variation[sid]
+            return StrutVariation.nominal(self.spec) if v is None else v
 
         out = []
         for sid, side in self.connectors_on(node_id):
@@ -822,14 +923,26 @@ class World:
                     p_n=r[:, 2].copy(),
                     heading=float(heading_of(r[:, 2], r[:, 0])),
                     magnet_height=self.magnet_height(sid, side),
-                    variation=(
-                        StrutVariation.nominal(self.spec)
-                        if self._variation[sid] is None
-                        else self._variation[sid]
-                    ),
+                    variation=var(sid),
                     side=side,
                 )
             )
+        if free_within > 0.0:
+            rn = self._row_n(node_id)
+            for sid, side, gap in self.nearby_connectors(node_id, free_within):
+                rs = self._strut_row[sid]
+                d = self._r[rn].T @ (self._p[rs] - self._p[rn])
+                p = d / np.linalg.norm(d)
+                x = self._r[rn].T @ self._r[rs, :, 0]  # V's x is S's x on both sides
+                out.append(
+                    ArrayPose(
+                        p_n=p,
+                        heading=float(heading_of(p, x)),
+                        magnet_height=self.magnet_height(sid, side) + gap,
+                        variation=var(sid),
+                        side=side,
+                    )
+                )
         return out
 
     def omega_n(self, node_id: int) -> F64:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -260,6 +261,14 @@ def test_no_attach_with_magnets_raised_until_lowered() -> None:
         if gaps[-1] > gaps[-2]:
             break
     assert min(gaps) < 1e-3 and w.connection(1, Side.UPPER) is None
+    # the node sees the hovering array: not attached, but within 5 mm of its surface
+    assert w.arrays(2) == []
+    ((sid, side, gap),) = w.nearby_connectors(2, 0.005)
+    assert (sid, side) == (1, Side.UPPER) and gap < 1e-3
+    (arr,) = w.arrays(2, free_within=0.005)
+    assert arr.side is Side.UPPER and arr.magnet_height == pytest.approx(0.006 + gap)
+    d = w.strut_position(1) - w.node_position(2)
+    np.testing.assert_allclose(arr.p_n, d / np.linalg.norm(d), atol=1e-12)
     w.set_wheel_speeds(1, Side.LOWER, 0.0, 0.0)
     w.set_magnet_height(1, Side.UPPER, 0.0)
     events: list[str] = []
@@ -334,6 +343,30 @@ def test_ground_truth_frames_and_imu_truth() -> None:
         vehicle_matrix(arrays[1].p_n, arrays[1].heading), w.r_n_v(2, Side.LOWER), atol=1e-12
     )
     assert arrays[1].variation.strut_id == 2
+
+
+def test_snapshot_is_plain_and_matches_queries() -> None:
+    w = load_scenario("fig9").build_world(seed=0)
+    w.set_wheel_speeds(4, Side.LOWER, 1.0, 0.5)
+    w.step(0.05)
+    snap = json.loads(json.dumps(w.snapshot()))
+    assert snap["time"] == pytest.approx(0.05)
+    assert [n["id"] for n in snap["nodes"]] == w.node_ids
+    s6 = next(s for s in snap["struts"] if s["id"] == 6)
+    assert s6["connectors"][1] == {
+        "side": "upper",
+        "node": None,
+        "p_n": None,
+        "heading": None,
+        "magnet_height": 0.003,
+        "wheel_angles": [0.0, 0.0],
+        "wheel_slip": [0.0, 0.0],
+        "lateral_slip": 0.0,
+    }
+    s4 = next(s for s in snap["struts"] if s["id"] == 4)
+    np.testing.assert_allclose(s4["q_w_s"], w.q_w_s(4))
+    np.testing.assert_allclose(s4["connectors"][0]["p_n"], w.p_n(4, Side.LOWER))
+    np.testing.assert_allclose(s4["connectors"][0]["wheel_angles"], [0.05, 0.025])
 
 
 def test_h_frame_follows_vertical_rotation_of_a_node() -> None:
