@@ -409,3 +409,130 @@ class CoordinatorCore:
     def drain(self) -> list[Out]:
         out, self.outbox = self.outbox, []
         return out
+
+
+class CoordinatorService:
+    """asyncio shell around :class:`CoordinatorCore`: the UDP endpoint (protocol.aio), a
+    ``tick`` loop at ``tick_hz`` and sd_notify (READY when bound, WATCHDOG while ticking).
+
+    Destinations: a unicast module is sent to the address its datagrams come from (the link's
+    peer table); a broadcast (``IdentifyRequest`` / ``BitStreamStop`` to every strut) is sent to
+    every known module of that kind.
+    """
+
+    def __init__(
+        self,
+        key: Any,
+        epoch: int,
+        listen: tuple[str, int] = ("127.0.0.1", 7600),
+        *,
+        core: CoordinatorCore | None = None,
+        faults: Any = None,
+        notifier: Any = None,
+        tick_hz: float = 20.0,
+    ) -> None:
+        from freesn_agent.sdnotify import Notifier
+
+        self.core = core or CoordinatorCore()
+        self.key, self.epoch, self.listen, self.faults = key, epoch, listen, faults
+        self.notifier = notifier or Notifier()
+        self.tick_hz = tick_hz
+        self.endpoint: Any = None
+        self._task: Any = None
+        self._wd: Any = None
+        self._ticked = False
+        self.unroutable = 0
+
+    async def start(self) -> None:
+        import asyncio
+
+        from protocol.aio import open_endpoint
+        from protocol.link import Link
+
+        loop = asyncio.get_running_loop()
+        link = Link(self.core.me, self.key, self.epoch, now=loop.time())
+        self.endpoint = await open_endpoint(
+            link, self.listen, clock=loop.time, on_event=self._on_event, faults=self.faults
+        )
+        self.notifier.ready(f"coordinator bound to {self.endpoint.local_addr}")
+        self._task = asyncio.create_task(self._loop())
+        if self.notifier.watchdog_interval:
+            self._wd = asyncio.create_task(self._watchdog())
+
+    async def _loop(self) -> None:
+        import asyncio
+
+        loop = asyncio.get_running_loop()
+        period = 1.0 / self.tick_hz
+        nxt = loop.time()
+        while True:
+            self.core.tick(loop.time())
+            self._flush()
+            self._ticked = True
+            nxt += period
+            await asyncio.sleep(max(0.0, nxt - loop.time()))
+
+    async def _watchdog(self) -> None:
+        import asyncio
+
+        iv = float(self.notifier.watchdog_interval)
+        while True:
+            await asyncio.sleep(iv)
+            if self._ticked:
+                self._ticked = False
+                self.notifier.watchdog()
+
+    def _flush(self) -> None:
+        ep = self.endpoint
+        if ep is None or ep.closing:
+            self.core.drain()
+            return
+        link = ep.link
+        for dst, msg in self.core.drain():
+            if dst.is_broadcast:
+                targets = [
+                    p.module
+                    for p in link.peers()
+                    if p.addr is not None
+                    and p.module.accepts(dst)
+                    and self.core.registry.is_alive(p.module)
+                ]
+            else:
+                targets = [dst]
+            for t in targets:
+                addr = link.peer_addr(t)
+                if addr is None:
+                    self.unroutable += 1
+                    continue
+                try:
+                    ep.send(msg, addr, dst if dst.is_broadcast else t)
+                except ValueError:
+                    self.unroutable += 1
+
+    def _on_event(self, ev: Any) -> None:
+        import asyncio
+
+        from protocol.link import Received
+
+        if isinstance(ev, Received):
+            now = asyncio.get_running_loop().time()
+            self.core.on_message(now, ev.src, ev.message, ev.epoch)
+            self._flush()
+
+    async def close(self) -> None:
+        import asyncio
+
+        self.notifier.stopping()
+        for t in (self._task, self._wd):
+            if t is not None:
+                t.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await t
+        if self.endpoint is not None:
+            self.endpoint.close()
+            await self.endpoint.wait_closed()
+
+    def stats(self) -> dict[str, Any]:
+        d: dict[str, Any] = self.endpoint.stats() if self.endpoint is not None else {}
+        d["unroutable"] = self.unroutable
+        return d
