@@ -403,3 +403,66 @@ def test_replay_window_model(counters: list[int]) -> None:
 def test_header_struct_is_22_bytes() -> None:
     assert HEADER.size == 22
     assert struct.calcsize(">2sBBBBHHIQ") == 22
+
+
+def _sample_wires() -> list[tuple[int, list[object]]]:
+    import numpy as np
+
+    from tests.test_protocol_messages import sample_messages
+
+    return [
+        (m.TYPE, msgpack.unpackb(msgpack.packb(m.to_wire(), use_single_float=True)))
+        for m in sample_messages(np.random.default_rng(3))
+    ]
+
+
+_WIRES = _sample_wires()
+_leaf = (
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**65), 2**65)
+    | st.floats()
+    | st.text(max_size=200)
+    | st.binary(max_size=4)
+    | st.lists(st.floats(), max_size=5)
+)
+
+
+def _paths(x: object, prefix: tuple[int, ...] = ()) -> list[tuple[int, ...]]:
+    out = [prefix] if prefix else []
+    if isinstance(x, list):
+        for i, y in enumerate(x):
+            out += _paths(y, (*prefix, i))
+    return out
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(range(len(_WIRES))), st.data())
+def test_signed_valid_payloads_with_one_field_replaced(idx: int, data: st.DataObject) -> None:
+    """Take a valid payload, replace one (possibly nested) element by an arbitrary value, sign
+    it properly: the link either delivers a *valid* message or counts a drop -- never raises,
+    never delivers something its own validators would refuse."""
+    import copy
+
+    mtype, wire = _WIRES[idx]
+    wire = copy.deepcopy(wire)
+    paths = _paths(wire)
+    if paths:
+        path = data.draw(st.sampled_from(paths))
+        node: list[object] = wire
+        for i in path[:-1]:
+            node = node[i]  # type: ignore[assignment]
+        node[path[-1]] = data.draw(_leaf)
+    try:
+        payload = msgpack.packb(wire, use_single_float=True)
+    except (OverflowError, ValueError):
+        return
+    head = HEADER.pack(MAGIC, 1, mtype, 1, 1, S3.packed, C0.packed, 5, 1) + payload
+    link = _fresh_receiver()
+    evs = link.receive_datagram(head + TEST_KEY.tag(head), SA, 0.0)
+    s = link.stats
+    assert s.delivered + s.dropped_total + s.unmatched_acks == 1
+    for e in evs:
+        if isinstance(e, Received):  # a delivered message re-encodes and decodes cleanly
+            again = encode(e.message, src=S3, dst=C0, epoch=5, counter=2, key=TEST_KEY)
+            assert received(_fresh_receiver().receive_datagram(again, SA, 0.0))
