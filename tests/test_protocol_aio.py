@@ -166,3 +166,31 @@ def test_endpoint_counts_transport_errors_and_garbage() -> None:
     assert s["transport_errors"] == 1 and s["received"] == 4 and s["dropped_total"] == 4
     d = s["dropped"]
     assert d["oversized"] == d["bad_magic"] == d["truncated"] == d["version"] == 1
+
+
+def test_callback_errors_are_isolated_and_queue_is_bounded() -> None:
+    async def main() -> tuple[Endpoint, Endpoint]:
+        calls = []
+
+        def bad(ev: Event) -> None:
+            calls.append(ev)
+            raise RuntimeError("application bug")
+
+        a = await open_endpoint(Link(C0, TEST_KEY, 1), on_event=bad)
+        b = await open_endpoint(Link(S3, TEST_KEY, 2), queue_size=3)
+        for _ in range(10):
+            b.send(Heartbeat(1.0, Health()), a.local_addr, C0)
+            a.send(Heartbeat(1.0, Health()), b.local_addr, S3)
+        for _ in range(500):  # bounded: at most 5 s
+            if a.link.stats.received >= 10 and b.link.stats.received >= 10:
+                break
+            await asyncio.sleep(0.01)
+        assert len(calls) == 11  # PeerUp + 10 heartbeats, despite the exceptions
+        for ep in (a, b):
+            ep.close()
+            await ep.wait_closed()
+        return a, b
+
+    a, b = asyncio.run(main())
+    assert a.callback_errors == 11 and a.stats()["delivered"] == 10
+    assert b.events.qsize() == 3 and b.queue_overflow == 11 - 3
