@@ -198,6 +198,15 @@ def test_one_sided_connection_needs_p_n_and_clearance() -> None:
         sc.build_world()
 
 
+def test_heading_on_the_upper_side_places_the_strut() -> None:
+    d = _doc("triangle")
+    del d["connections"][2]["heading_deg"]  # strut 2 lower
+    d["connections"][3]["heading_deg"] = 25.0  # strut 2 upper, on node 3
+    w = parse_scenario(d, "ok.toml").build_world()
+    assert w.heading(2, Side.UPPER) == pytest.approx(math.radians(25.0), abs=1e-9)
+    np.testing.assert_allclose(w.p_n(2, Side.UPPER), [-0.5, 0.0, -math.sqrt(3) / 2], atol=1e-9)
+
+
 def test_load_errors(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"no such shipped scenario or file.*shipped: fig9"):
         load_scenario("nope")

@@ -401,3 +401,24 @@ def test_settle_rejects_impossible_closure() -> None:
     with pytest.raises(ValueError, match="cannot be closed"):
         w.attach(1, Side.UPPER, 2, tolerance=0.005)
     assert w.connection(1, Side.UPPER) is None
+
+
+def test_fig9_free_structure_stays_closed_with_virtual_node() -> None:
+    w = load_scenario("fig9").build_world(seed=0)
+    worst, slip = _random_steps(w, 300, 0.02, seed=5)
+    assert worst <= 1e-9 and _edge_lengths_ok(w) <= 1e-9 and slip > 1e-3
+    assert w.connection(6, Side.UPPER) is None  # V6 stays virtual (magnets at 3 mm, no node)
+    # the free strut follows node 2 rigidly: radial at the reach
+    centre = w.node_position(2) + w.reach(6, Side.LOWER) * (w.r_w_n(2) @ w.p_n(6, Side.LOWER))
+    np.testing.assert_allclose(w.strut_position(6), centre, atol=1e-12)
+
+
+def test_arrays_feed_the_field_model() -> None:
+    """World → A1's field model: the strongest free-space field is at the sensor nearest p_n."""
+    from freesn_sim.field import free_field, sensor_points
+
+    w = load_scenario("single-strut").build_world(seed=0, nominal=True)
+    pts = sensor_points()
+    b = free_field(w.arrays(1), pts)
+    nearest = int(np.argmax(pts @ w.p_n(1, Side.LOWER)))
+    assert int(np.argmax(np.linalg.norm(b, axis=1))) == nearest
