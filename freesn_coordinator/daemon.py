@@ -475,7 +475,7 @@ class CoordinatorService:
     async def _watchdog(self) -> None:
         import asyncio
 
-        iv = float(self.notifier.watchdog_interval)
+        iv = float(self.notifier.watchdog_interval or 1.0)
         while True:
             await asyncio.sleep(iv)
             if self._ticked:
