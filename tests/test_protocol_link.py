@@ -4,6 +4,7 @@ and a hypothesis property test (random / mutated / signed-garbage datagrams -> c
 from __future__ import annotations
 
 import struct
+from collections.abc import Sequence
 
 import msgpack
 import pytest
@@ -33,6 +34,8 @@ from protocol.messages import (
     MagnetHeight,
     ModuleId,
     ModuleKind,
+    PoseRecord,
+    StateSnapshot,
     StopAll,
 )
 from protocol.signing import KeyRing, SwarmKey
@@ -58,7 +61,7 @@ def deliver(src: Link, dst: Link, dst_addr_of_src: tuple[str, int], now: float) 
     return evs
 
 
-def received(evs: list[object]) -> list[Received]:
+def received(evs: Sequence[object]) -> list[Received]:
     return [e for e in evs if isinstance(e, Received)]
 
 
@@ -280,9 +283,7 @@ def test_oversize_refused_at_send_nothing_queued() -> None:
     assert c.datagrams_to_send(0.0) == []
 
 
-def _huge_snapshot():  # type: ignore[no-untyped-def]
-    from protocol.messages import PoseRecord, StateSnapshot
-
+def _huge_snapshot() -> StateSnapshot:
     return StateSnapshot(
         1,
         1,
