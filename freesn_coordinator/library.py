@@ -1,0 +1,406 @@
+"""Library-based behaviours (paper Sec. V-B, Fig. 11): match, map and sequence meta-tasks.
+
+A *behaviour file* (TOML, shipped ones in ``freesn_coordinator/behaviours/``) names a
+configuration — abstract node and strut names, each strut's lower and upper node (or a free end) —
+and a sequence of parameterised meta-tasks.  The coordinator
+
+1. **matches** the live topology 𝔾 of a group against the library (:func:`candidates`): a behaviour
+   fits when its configuration is isomorphic to the group's graph, virtual nodes to free ends;
+2. **maps** behaviour modules to actual modules (:class:`Mapping`): node names to ``node_id``, strut
+   names to ``strut_id`` *and direction*: a strut mounted the other way round has its sides swapped,
+   so "lower vehicle of s1" is sent to the side that is actually on the intended node;
+3. **sequences** the tasks (:class:`Sequencer`, sans-IO): tasks between two ``sync`` tasks form one
+   step and run in parallel; a step ends when every task in it is reported done (or a ``wait``
+   elapses); a step that exceeds its timeout fails the behaviour.
+
+Meta-tasks (``kind``): ``vehicle`` (drive a connector to a unit-vector target in its node's H or N
+frame, optional heading — Sec. V-A controller), ``magnet`` (magnet height, m), ``drive`` (raw wheel
+speeds for a duration), ``wait`` (seconds), ``sync`` (barrier).  The sequencer emits
+:class:`CommandIntent` objects; the daemon turns them into protocol commands and reports completion
+with :meth:`Sequencer.task_done`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterable
+from collections.abc import Mapping as MappingT
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import networkx as nx
+from networkx.algorithms import isomorphism
+
+from freesn_agent.errors import ConfigError
+from freesn_agent.ids import Side
+
+from .topology import is_virtual
+
+__all__ = [
+    "Behaviour",
+    "CommandIntent",
+    "Mapping",
+    "Sequencer",
+    "StrutSpec",
+    "Task",
+    "candidates",
+    "load_behaviour",
+    "load_library",
+    "match",
+]
+
+TASK_KINDS = ("vehicle", "magnet", "drive", "wait", "sync")
+_TASK_KEYS: dict[str, set[str]] = {
+    "vehicle": {"kind", "strut", "side", "target", "frame", "heading", "timeout_s"},
+    "magnet": {"kind", "strut", "side", "height_m", "timeout_s"},
+    "drive": {"kind", "strut", "side", "left_rad_s", "right_rad_s", "duration_s"},
+    "wait": {"kind", "seconds"},
+    "sync": {"kind", "timeout_s"},
+}
+
+
+@dataclass(frozen=True)
+class StrutSpec:
+    """A strut of a behaviour's configuration: nodes on its lower/upper side (None = free end)."""
+
+    name: str
+    lower: str | None
+    upper: str | None
+
+
+@dataclass(frozen=True, eq=False)
+class Task:
+    """One meta-task; ``params`` holds the kind-specific fields (SI units)."""
+
+    index: int
+    kind: str
+    strut: str | None = None
+    side: Side | None = None
+    params: MappingT[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class Behaviour:
+    """A library behaviour: configuration and task sequence."""
+
+    name: str
+    description: str
+    nodes: tuple[str, ...]
+    struts: tuple[StrutSpec, ...]
+    tasks: tuple[Task, ...]
+    step_timeout_s: float = 120.0
+
+    def graph(self) -> nx.MultiGraph:
+        """Undirected multigraph of the configuration; free ends become ``("free", strut)``."""
+        g = nx.MultiGraph()
+        for n in self.nodes:
+            g.add_node(n, virtual=False)
+        for s in self.struts:
+            a = s.lower if s.lower is not None else ("free", s.name)
+            b = s.upper if s.upper is not None else ("free", s.name)
+            for end in (a, b):
+                if isinstance(end, tuple):
+                    g.add_node(end, virtual=True)
+            g.add_edge(a, b, key=s.name)
+        return g
+
+    def steps(self) -> list[list[Task]]:
+        """Tasks grouped into parallel steps separated by ``sync`` tasks."""
+        out: list[list[Task]] = [[]]
+        for t in self.tasks:
+            if t.kind == "sync":
+                if out[-1]:
+                    out.append([])
+            else:
+                out[-1].append(t)
+        return [s for s in out if s]
+
+
+def _need(d: MappingT[str, Any], key: str, where: str) -> Any:
+    if key not in d:
+        raise ConfigError(f"{where}: missing '{key}'")
+    return d[key]
+
+
+def _parse_side(v: Any, where: str) -> Side:
+    if not isinstance(v, str) or v.lower() not in ("lower", "upper"):
+        raise ConfigError(f"{where}.side: must be 'lower' or 'upper', got {v!r}")
+    return Side.LOWER if v.lower() == "lower" else Side.UPPER
+
+
+def _parse_task(i: int, raw: MappingT[str, Any], struts: set[str], source: str) -> Task:
+    where = f"{source}: task[{i}]"
+    kind = _need(raw, "kind", where)
+    if kind not in TASK_KINDS:
+        raise ConfigError(f"{where}.kind: unknown {kind!r} (one of {', '.join(TASK_KINDS)})")
+    unknown = set(raw) - _TASK_KEYS[kind]
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {sorted(unknown)} for kind '{kind}'")
+    if kind in ("wait", "sync"):
+        params: dict[str, Any] = {}
+        if kind == "wait":
+            secs = float(_need(raw, "seconds", where))
+            if not 0.0 <= secs <= 3600.0:
+                raise ConfigError(f"{where}.seconds: must lie in [0, 3600]")
+            params["seconds"] = secs
+        if "timeout_s" in raw:
+            params["timeout_s"] = float(raw["timeout_s"])
+        return Task(i, kind, params=params)
+    strut = _need(raw, "strut", where)
+    if strut not in struts:
+        raise ConfigError(f"{where}.strut: {strut!r} is not a strut of the configuration")
+    side = _parse_side(_need(raw, "side", where), where)
+    params = {k: v for k, v in raw.items() if k not in ("kind", "strut", "side")}
+    if kind == "vehicle":
+        tgt = _need(raw, "target", where)
+        if not (isinstance(tgt, list) and len(tgt) == 3):
+            raise ConfigError(f"{where}.target: must be a list of 3 numbers")
+        norm = math.sqrt(sum(float(x) ** 2 for x in tgt))
+        if norm < 1e-9:
+            raise ConfigError(f"{where}.target: must not be the zero vector")
+        params["target"] = tuple(float(x) / norm for x in tgt)
+        frame = str(raw.get("frame", "H")).upper()
+        if frame not in ("H", "N"):
+            raise ConfigError(f"{where}.frame: must be 'H' or 'N'")
+        params["frame"] = frame
+        if "heading" in raw:
+            params["heading"] = math.radians(float(raw["heading"]))  # file in degrees
+    elif kind == "magnet":
+        h = float(_need(raw, "height_m", where))
+        if not -0.015 <= h <= 0.010:
+            raise ConfigError(f"{where}.height_m: {h} outside Table I range [-0.015, 0.010] m")
+        params["height_m"] = h
+    elif kind == "drive":
+        for k in ("left_rad_s", "right_rad_s", "duration_s"):
+            params[k] = float(_need(raw, k, where))
+    return Task(i, kind, strut=strut, side=side, params=params)
+
+
+def parse_behaviour(data: MappingT[str, Any], source: str = "behaviour") -> Behaviour:
+    """Validate a parsed TOML document; :class:`ConfigError` names the bad field."""
+    unknown = set(data) - {"behaviour", "configuration", "task"}
+    if unknown:
+        raise ConfigError(f"{source}: unknown top-level key(s) {sorted(unknown)}")
+    head = _need(data, "behaviour", source)
+    name = str(_need(head, "name", f"{source}: [behaviour]"))
+    conf = _need(data, "configuration", source)
+    nodes = tuple(str(n) for n in _need(conf, "nodes", f"{source}: [configuration]"))
+    if len(set(nodes)) != len(nodes):
+        raise ConfigError(f"{source}: configuration.nodes has duplicates")
+    struts = []
+    for i, s in enumerate(_need(conf, "struts", f"{source}: [configuration]")):
+        where = f"{source}: configuration.struts[{i}]"
+        bad = set(s) - {"name", "lower", "upper"}
+        if bad:
+            raise ConfigError(f"{where}: unknown key(s) {sorted(bad)}")
+        lo, up = s.get("lower") or None, s.get("upper") or None
+        for side_name, v in (("lower", lo), ("upper", up)):
+            if v is not None and v not in nodes:
+                raise ConfigError(f"{where}.{side_name}: unknown node {v!r}")
+        if lo is None and up is None:
+            raise ConfigError(f"{where}: a strut needs at least one node")
+        if lo is not None and lo == up:
+            raise ConfigError(f"{where}: lower and upper are the same node {lo!r}")
+        struts.append(StrutSpec(str(_need(s, "name", where)), lo, up))
+    names = [s.name for s in struts]
+    if len(set(names)) != len(names):
+        raise ConfigError(f"{source}: configuration.struts has duplicate names")
+    tasks = tuple(_parse_task(i, t, set(names), source) for i, t in enumerate(data.get("task", [])))
+    return Behaviour(
+        name=name,
+        description=str(head.get("description", "")),
+        nodes=nodes,
+        struts=tuple(struts),
+        tasks=tasks,
+        step_timeout_s=float(head.get("step_timeout_s", 120.0)),
+    )
+
+
+def load_behaviour(path: str | Path) -> Behaviour:
+    """Load one behaviour file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"{p}: {exc}") from None
+    return parse_behaviour(data, str(p))
+
+
+def load_library(extra: Iterable[str | Path] = ()) -> list[Behaviour]:
+    """The shipped behaviours plus those in ``extra`` files, sorted by name."""
+    out = []
+    root = resources.files("freesn_coordinator").joinpath("behaviours")
+    for entry in sorted(root.iterdir(), key=lambda e: e.name):
+        if entry.name.endswith(".toml"):
+            out.append(parse_behaviour(tomllib.loads(entry.read_text()), entry.name))
+    out += [load_behaviour(p) for p in extra]
+    return sorted(out, key=lambda b: b.name)
+
+
+@dataclass(frozen=True)
+class Mapping:
+    """Behaviour modules -> actual modules.  ``struts[name] = (strut_id, flipped)``."""
+
+    behaviour: str
+    nodes: MappingT[str, int]
+    struts: MappingT[str, tuple[int, bool]]
+
+    def actual_side(self, strut: str, side: Side) -> Side:
+        """The actual side of the strut that plays ``side`` in the behaviour."""
+        return side.other if self.struts[strut][1] else side
+
+
+def _group_graph(topology_graph: nx.MultiDiGraph) -> nx.MultiGraph:
+    g = nx.MultiGraph()
+    for n in topology_graph.nodes:
+        g.add_node(n, virtual=is_virtual(n))
+    for u, v, k in topology_graph.edges(keys=True):
+        g.add_edge(u, v, key=k)
+    return g
+
+
+def match(behaviour: Behaviour, topology_graph: nx.MultiDiGraph) -> list[Mapping]:
+    """Every mapping of ``behaviour``'s configuration onto one group's topology graph.
+
+    ``topology_graph`` is a MultiDiGraph as kept by :class:`~freesn_coordinator.topology.Topology`
+    (edges lower-node -> upper-node, key = strut_id, :class:`VirtualNode` free ends); pass one
+    connected group.  Node correspondences come from networkx's VF2 multigraph matcher; parallel
+    struts between the same pair are assigned in id order.  Mappings are returned in a
+    deterministic order (sorted by node assignment).
+    """
+    bg = behaviour.graph()
+    ag = _group_graph(topology_graph)
+    if bg.number_of_nodes() != ag.number_of_nodes() or bg.number_of_edges() != ag.number_of_edges():
+        return []
+    gm = isomorphism.MultiGraphMatcher(ag, bg, node_match=lambda a, b: a["virtual"] == b["virtual"])
+    out: dict[tuple[tuple[str, int], ...], Mapping] = {}
+    for a2b in gm.isomorphisms_iter():
+        b2a = {b: a for a, b in a2b.items()}
+        nodes = {n: int(b2a[n]) for n in behaviour.nodes}
+        struts: dict[str, tuple[int, bool]] = {}
+        used: set[int] = set()
+        ok = True
+        for s in behaviour.struts:
+            lo = b2a[s.lower if s.lower is not None else ("free", s.name)]
+            up = b2a[s.upper if s.upper is not None else ("free", s.name)]
+            options = sorted(
+                [(k, False) for k in topology_graph.get_edge_data(lo, up, default={})]
+                + [(k, True) for k in topology_graph.get_edge_data(up, lo, default={})]
+            )
+            options = [(k, f) for k, f in options if k not in used]
+            if not options:
+                ok = False
+                break
+            struts[s.name] = options[0]
+            used.add(options[0][0])
+        if ok:
+            key = tuple(sorted(nodes.items()))
+            out.setdefault(key, Mapping(behaviour.name, nodes, struts))
+    return [out[k] for k in sorted(out)]
+
+
+def candidates(
+    library: Iterable[Behaviour], topology_graph: nx.MultiDiGraph
+) -> list[tuple[Behaviour, list[Mapping]]]:
+    """Behaviours of ``library`` that fit the group, each with its mappings."""
+    res = []
+    for b in library:
+        m = match(b, topology_graph)
+        if m:
+            res.append((b, m))
+    return res
+
+
+@dataclass(frozen=True)
+class CommandIntent:
+    """A command the daemon should send: ``kind`` in vehicle/magnet/drive, on actual modules."""
+
+    task_index: int
+    kind: str
+    strut_id: int
+    side: Side
+    params: MappingT[str, Any]
+
+
+class Sequencer:
+    """Runs a mapped behaviour step by step (sans-IO; times in seconds of any monotonic clock).
+
+    ``poll(now)`` returns the intents to send when a step starts; the caller reports finished
+    tasks with :meth:`task_done`.  ``state`` is ``"idle"``, ``"running"``, ``"done"`` or
+    ``"failed"`` (``failure`` says why).
+    """
+
+    def __init__(self, behaviour: Behaviour, mapping: Mapping) -> None:
+        if mapping.behaviour != behaviour.name:
+            raise ValueError("mapping belongs to another behaviour")
+        self.behaviour = behaviour
+        self.mapping = mapping
+        self._steps = behaviour.steps()
+        self._step = -1
+        self._pending: set[int] = set()
+        self._step_started = 0.0
+        self._wait_until = 0.0
+        self.state = "idle"
+        self.failure = ""
+
+    @property
+    def step(self) -> int:
+        """Index of the running step (−1 before the start)."""
+        return self._step
+
+    @property
+    def pending(self) -> frozenset[int]:
+        """Task indices of the current step not yet reported done."""
+        return frozenset(self._pending)
+
+    def task_done(self, task_index: int) -> None:
+        self._pending.discard(task_index)
+
+    def fail(self, reason: str) -> None:
+        self.state, self.failure = "failed", reason
+
+    def _timeout(self, tasks: list[Task]) -> float:
+        t = [float(x.params["timeout_s"]) for x in tasks if "timeout_s" in x.params]
+        return max(t) if t else self.behaviour.step_timeout_s
+
+    def poll(self, now: float) -> list[CommandIntent]:
+        """Advance; return the intents of a step that starts now (empty otherwise)."""
+        if self.state in ("done", "failed"):
+            return []
+        if self.state == "running" and (self._pending or now < self._wait_until):
+            if now - self._step_started > self._timeout(self._steps[self._step]):
+                self.fail(f"step {self._step} timed out waiting for tasks {sorted(self._pending)}")
+            return []
+        self.state = "running"
+        self._step += 1
+        if self._step >= len(self._steps):
+            self.state = "done"
+            return []
+        tasks = self._steps[self._step]
+        self._step_started = now
+        # wait tasks and timed wheel drives end by the clock, not by a report
+        self._wait_until = now + max(
+            (
+                t.params["seconds"] if t.kind == "wait" else t.params["duration_s"]
+                for t in tasks
+                if t.kind in ("wait", "drive")
+            ),
+            default=0.0,
+        )
+        intents = []
+        self._pending = set()
+        for t in tasks:
+            if t.kind == "wait":
+                continue
+            assert t.strut is not None and t.side is not None
+            strut_id, _ = self.mapping.struts[t.strut]
+            side = self.mapping.actual_side(t.strut, t.side)
+            params = dict(t.params)
+            params.pop("timeout_s", None)
+            intents.append(CommandIntent(t.index, t.kind, strut_id, side, params))
+            if t.kind != "drive":
+                self._pending.add(t.index)
+        return intents
