@@ -422,3 +422,49 @@ def test_arrays_feed_the_field_model() -> None:
     b = free_field(w.arrays(1), pts)
     nearest = int(np.argmax(pts @ w.p_n(1, Side.LOWER)))
     assert int(np.argmax(np.linalg.norm(b, axis=1))) == nearest
+
+
+def test_yaw_diff_agrees_with_eq18_after_motion() -> None:
+    """ψ_S from the truth equals Eq. 18 applied to the strut axis seen from both H frames."""
+    w = load_scenario("triangle").build_world(seed=0)
+    _random_steps(w, 200, 0.02, seed=8)
+    for s in (2, 3):
+        lo, up = w.connection(s, Side.LOWER), w.connection(s, Side.UPPER)
+        zf, zc = w.z_h(s, lo), w.z_h(s, up)
+        pf, pc = zf * [1, 1, 0], zc * [1, 1, 0]  # Eq. 19
+        pf, pc = pf / np.linalg.norm(pf), pc / np.linalg.norm(pc)
+        z_t = math.atan2(float(np.cross(pc, pf)[2]), float(pc @ pf))  # Eq. 18
+        assert z_t == pytest.approx(w.yaw_diff(s), abs=1e-12)
+    assert abs(w.yaw_diff(2)) > 1e-4  # the top node did turn
+
+
+def test_feasible_hinge_swing_of_the_triangle_rolls_without_slip() -> None:
+    """Commands computed (Eq. 26) for a rigid swing of the triangle about its base edge at
+    0.2 rad/s: no slip, exact closure, the top node on the analytic circle."""
+    sc = load_scenario("triangle")
+    w = sc.build_world(seed=0)
+    for s in (2, 3):  # re-seat the lower vehicles facing ±y (heading 90°), as a controller would
+        w.detach(s, Side.UPPER)
+        w.detach(s, Side.LOWER)
+        lo = 1 if s == 2 else 2
+        w.place_strut(s, Side.LOWER, lo, w.p_n(s, Side.LOWER, lo), math.radians(90.0))
+        w.attach(s, Side.LOWER, lo, settle=False)
+        w.attach(s, Side.UPPER, 3, settle=False)
+    w.settle()
+    rate, e = 0.2, np.array([1.0, 0.0, 0.0])  # hinge axis = base edge (node 1 -> node 2)
+    for s in (2, 3):
+        e_v = w.r_n_v(s, Side.LOWER).T @ e  # nodes 1, 2 are upright: N = W
+        assert abs(e_v[0]) < 1e-12  # facing ±y: the swing has no sideways component
+        w.set_wheel_speeds(s, Side.LOWER, *body_to_wheel(rate * e_v[1:]))
+    top0 = w.node_position(3) - w.node_position(1)
+    dt, n = 0.01, 100
+    for _ in range(n):
+        rep = w.step(dt)
+        assert rep.closure_residual <= 1e-9 and rep.slip_speed_rms < 1e-9
+    a = rate * n * dt
+    rot = np.array([[1, 0, 0], [0, math.cos(a), -math.sin(a)], [0, math.sin(a), math.cos(a)]])
+    np.testing.assert_allclose(w.node_position(3) - w.node_position(1), rot @ top0, atol=1e-9)
+    for s, sd in ((2, Side.LOWER), (2, Side.UPPER), (3, Side.LOWER), (3, Side.UPPER)):
+        assert np.max(np.abs(w.slip(s, sd).wheel)) < 1e-7
+    # the top node turned with the struts: its H frame yawed by the vertical part (0 here)
+    np.testing.assert_allclose(w.omega_n(3), w.r_w_n(3).T @ (rate * e), atol=1e-9)
