@@ -141,6 +141,27 @@ def _exp_so3(rv: F64) -> F64:
     return out
 
 
+def _log_so3(r: F64) -> F64:
+    """Rotation vectors ``(n, 3)`` of rotation matrices ``(n, 3, 3)``.
+
+    ``θ = atan2(|v|, (tr R − 1)/2)`` with ``v = vee(R − Rᵀ)/2 = sin θ · axis``: exact and
+    well-conditioned below ~3 rad, which per-step increments always are; rows beyond fall back
+    to ``quat.to_rotvec(quat.from_matrix(.))`` (5× slower, so not the default here)."""
+    v = 0.5 * np.stack(
+        [r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]], axis=-1
+    )
+    s = np.sqrt(np.einsum("ni,ni->n", v, v))
+    c = 0.5 * (r[:, 0, 0] + r[:, 1, 1] + r[:, 2, 2] - 1.0)
+    th = np.arctan2(s, c)
+    small = s < 1e-8
+    k = np.where(small, 1.0 + th * th / 6.0, th / np.where(small, 1.0, s))
+    out: F64 = k[:, None] * v
+    big = th > 3.0
+    if np.any(big):
+        out[big] = quat.to_rotvec(quat.from_matrix(r[big]))
+    return out
+
+
 _RIDGE = 1e-13  # relative Tikhonov term: picks the minimum-norm solution of singular systems
 
 
@@ -641,7 +662,7 @@ class World:
             # relative (vehicle) and body rotation increments in one conversion
             d_rel = np.swapaxes(r_nv_old, 1, 2) @ self._r_n_v(t)
             d_body = np.swapaxes(r_old[rot], 1, 2) @ self._r[rot]
-            rv = quat.to_rotvec(quat.from_matrix(np.concatenate([d_rel, d_body])))
+            rv = _log_so3(np.concatenate([d_rel, d_body]))
             rho = rv[:n_att]  # (n_att, 3) rad, in V at the start of the step
             # ground-truth slip: commanded wheel angles minus what the vehicles really rolled
             cmd = np.array([self._conn[(s, sd)].wheel_cmd for s, sd, _ in t.att])
