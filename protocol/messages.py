@@ -604,17 +604,22 @@ class Track(_TrackFields):
                 and type(z) is float
                 and abs(x * x + y * y + z * z - 1.0) <= 2 * UNIT_TOL
             ):
-                if strut_id is None and side is None and id_source == 0:
+                if (
+                    strut_id is None
+                    and side is None
+                    and (type(id_source) is int or type(id_source) is IdSource)
+                    and id_source == 0
+                ):
                     return tuple.__new__(
                         cls, (track_id, p_n, score, None, None, IdSource.NONE, decoding)
                     )
                 if (
                     type(strut_id) is int
                     and 0 <= strut_id <= NUM_MAX
+                    and (type(side) is int or type(side) is Side)
                     and (side == 0 or side == 1)
+                    and (type(id_source) is int or type(id_source) is IdSource)
                     and (id_source == 1 or id_source == 2)
-                    and not isinstance(side, bool)
-                    and not isinstance(id_source, bool)
                 ):
                     return tuple.__new__(
                         cls,

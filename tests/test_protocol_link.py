@@ -3,6 +3,7 @@ and a hypothesis property test (random / mutated / signed-garbage datagrams -> c
 
 from __future__ import annotations
 
+import contextlib
 import struct
 from collections.abc import Sequence
 
@@ -467,3 +468,32 @@ def test_signed_valid_payloads_with_one_field_replaced(idx: int, data: st.DataOb
         if isinstance(e, Received):  # a delivered message re-encodes and decodes cleanly
             again = encode(e.message, src=S3, dst=C0, epoch=5, counter=2, key=TEST_KEY)
             assert received(_fresh_receiver().receive_datagram(again, SA, 0.0))
+
+
+@settings(max_examples=600, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(range(len(_WIRES))), st.data())
+def test_decoder_raises_only_protocol_errors(idx: int, data: st.DataObject) -> None:
+    """Stronger than the link-level tests (the link also counts unexpected exceptions as
+    ``malformed``): the decoder itself raises nothing but ProtocolError subclasses."""
+    import copy
+
+    from protocol.codec import decode_payload
+    from protocol.errors import ProtocolError
+
+    mtype, wire = _WIRES[idx]
+    wire = copy.deepcopy(wire)
+    for _ in range(data.draw(st.integers(1, 3))):
+        paths = _paths(wire)
+        if not paths:
+            break
+        path = data.draw(st.sampled_from(paths))
+        node: list[object] = wire
+        for i in path[:-1]:
+            node = node[i]  # type: ignore[assignment]
+        node[path[-1]] = data.draw(_leaf | _any_wire)
+    try:
+        payload = msgpack.packb(wire, use_single_float=data.draw(st.booleans()))
+    except (OverflowError, ValueError):
+        return
+    with contextlib.suppress(ProtocolError):  # anything else fails the test
+        decode_payload(mtype, payload)
