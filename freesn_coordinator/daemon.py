@@ -81,6 +81,8 @@ class CoordinatorCore:
         self.struts: dict[int, StrutView] = {}
         self.edges: dict[tuple[int, Side], EdgeInfo] = {}
         self.estimate: Any = None
+        #: node -> (root, position, q_Hr_N) from the last fusion that contained it
+        self.last_node_pose: dict[int, tuple[Any, np.ndarray, np.ndarray]] = {}
         self.fusion_errors = 0
         self.fusion_runs = 0
         self.last_fusion_error = ""
@@ -147,6 +149,9 @@ class CoordinatorCore:
         for (sid, side), e in list(self.edges.items()):
             if e.node == node:
                 del self.edges[(sid, side)]
+                self.outbox.append(
+                    (pm.ModuleId.strut(sid), pm.AttachSide(self._cid(), side, None, None, False))
+                )
                 with contextlib.suppress(TopologyError):
                     self.topology.disconnect(sid, side)
         with contextlib.suppress(TopologyError):
@@ -229,9 +234,11 @@ class CoordinatorCore:
 
     def _identify(self, now: float, node: int, t: pm.Track, nv: NodeView) -> None:
         est = self.estimate
-        if est is not None and node in est.node_position:
-            free = self._free_ends(node)
-            hit = self.identifier.search(node, t.p_n, est.node_position, est.node_orientation, free)
+        last = self.last_node_pose.get(node)
+        if est is not None and last is not None and last[0] in est.roots:
+            # Fig. 6 first branch: the node's pose is known (now, or before it dropped out)
+            free = self._free_ends(last[0])
+            hit = self.identifier.search(node, t.p_n, {node: last[1]}, {node: last[2]}, free)
             if hit is not None:
                 sid, side = hit
                 self.outbox.append(
@@ -249,10 +256,11 @@ class CoordinatorCore:
             self.identifier.broadcast(now, node, t.track_id, t.p_n, nv.q_h_n, unknown)
         )
 
-    def _free_ends(self, node: int) -> dict[int, tuple[Side, np.ndarray, np.ndarray]]:
+    def _free_ends(self, root: Any) -> dict[int, tuple[Side, np.ndarray, np.ndarray]]:
+        """Struts of the group rooted at ``root`` with one free connector: (free side,
+        predicted node centre on it, strut centre), root frame."""
         est = self.estimate
         out = {}
-        root = est.node_root.get(node)
         for sid, pos in est.free_end_position.items():
             if est.strut_root.get(sid) != root:
                 continue
@@ -331,6 +339,12 @@ class CoordinatorCore:
                     self.last_fusion_error = f"optimise: {exc}"
             self.estimate = res
             self.fusion_runs += 1
+            for n, pos in res.node_position.items():
+                self.last_node_pose[n] = (
+                    res.node_root.get(n),
+                    np.asarray(pos),
+                    np.asarray(res.node_orientation[n]),
+                )
         except (FusionError, ValueError, KeyError) as exc:
             self.fusion_errors += 1
             self.last_fusion_error = str(exc)[:200]

@@ -285,8 +285,11 @@ def default_cache_dir() -> str:
 class Swarm:
     """Builds and runs one fake swarm (call :meth:`run` inside the event loop)."""
 
-    def __init__(self, opts: SwarmOptions, localizer: Any = None) -> None:
-        """``localizer``: the nodes' localizer (default: the shipped ONNX model)."""
+    def __init__(
+        self, opts: SwarmOptions, localizer: Any = None, localizer_factory: Any = None
+    ) -> None:
+        """``localizer``: the nodes' localizer (default: the shipped ONNX model);
+        ``localizer_factory(swarm, node_id)``, if given, makes one per node instead (tests)."""
         from freesn_agent.localizer.model import Localizer
 
         from .scenario import load_scenario
@@ -309,10 +312,13 @@ class Swarm:
             swing=opts.swing,
             l_max=opts.l_max,
             cache_dir=opts.cache_dir or default_cache_dir(),
-            key_extra=opts.scenario,
+            key_extra=f"{opts.scenario}:seed={opts.seed}",
         )
         self.key = SwarmKey(hashlib.sha256(f"freesn-swarm-{opts.seed}".encode()).digest(), 1)
-        self.localizer = localizer if localizer is not None else Localizer.load()
+        self.localizer_factory = localizer_factory
+        if localizer is None and localizer_factory is None:
+            localizer = Localizer.load()
+        self.localizer = localizer
         self.fmt = BitFrameFormat(bit_rate=opts.bit_rate, swing_height=opts.swing)
         self.agents: dict[pm.ModuleId, AgentRuntime] = {}
         self.coordinator: Any = None
@@ -376,13 +382,18 @@ class Swarm:
             self.key,
             self._epoch(me),
             hal_ctx=HalContext(mid, kind, sim=self.port),
-            localizer=self.localizer if kind == "node" else None,
+            localizer=self._localizer_for(mid) if kind == "node" else None,
             faults=self._faults(int(me.packed)),
         )
         await rt.start()
         self.agents[me] = rt
         self._update_peers()
         return rt
+
+    def _localizer_for(self, node: int) -> Any:
+        if self.localizer_factory is not None:
+            return self.localizer_factory(self, node)
+        return self.localizer
 
     async def stop_agent(self, me: pm.ModuleId) -> None:
         rt = self.agents.pop(me)
@@ -421,50 +432,65 @@ class Swarm:
     def done(self) -> bool:
         return self.identified_map() == self.truth()
 
-    async def run(self) -> dict[str, Any]:
+    async def setup(self) -> None:
+        """Field tables, world loop, coordinator, then one agent per module."""
         loop = asyncio.get_running_loop()
-        wall0 = time.perf_counter()
+        self._wall0 = time.perf_counter()
         self.port.prepare()
-        wall_prep = time.perf_counter() - wall0
+        self._wall_prep = time.perf_counter() - self._wall0
         self.t_start = loop.time()
-        world_task = asyncio.create_task(self._world_loop())
+        self._world_task = asyncio.create_task(self._world_loop())
         await self.start_coordinator()
         for n in self.world.node_ids:
             await self.start_agent("node", n)
         for s in self.world.strut_ids:
             await self.start_agent("strut", s)
+
+    async def wait_for(self, predicate: Any, within: float, poll: float = 0.1) -> float | None:
+        """Run until ``predicate()`` holds (returns the simulated time it took) or ``within``
+        simulated seconds pass (returns None)."""
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        while loop.time() - t0 < within:
+            if predicate():
+                return loop.time() - t0
+            await asyncio.sleep(poll)
+        return loop.time() - t0 if predicate() else None
+
+    async def teardown(self) -> None:
+        for a in list(self.agents):
+            await self.stop_agent(a)
+        await self.stop_coordinator()
+        self._world_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._world_task
+
+    async def run(self) -> dict[str, Any]:
+        """:meth:`setup`, run until identified and fused (plus ``settle_after``) or
+        ``duration``, evaluate, :meth:`teardown`."""
+        loop = asyncio.get_running_loop()
+        await self.setup()
         end = self.t_start + self.opts.duration
         while loop.time() < end:
             await asyncio.sleep(0.1)
             now = loop.time()
-            if self.t_identified is None and self.done():
-                self.t_identified = now
-            if (
-                self.t_identified is not None
-                and self.t_fused is None
-                and self.coordinator.core.estimate is not None
-                and self.coordinator.core.fusion_runs > 0
-            ):
-                self.t_fused = now
             if not self.done():
-                self.t_identified = None
-                self.t_fused = None
+                self.t_identified = self.t_fused = None
+                continue
+            if self.t_identified is None:
+                self.t_identified = now
+            if self.t_fused is None and self.coordinator.core.fusion_runs > 0:
+                self.t_fused = now
             if (
                 self.opts.stop_when_done
                 and self.t_fused is not None
                 and now - self.t_fused >= self.opts.settle_after
             ):
                 break
-        sim_time = loop.time() - self.t_start
-        res = self.results(sim_time)
-        res["wall_time_s"] = round(time.perf_counter() - wall0, 3)
-        res["field_table_wall_s"] = round(wall_prep, 3)
-        for a in list(self.agents):
-            await self.stop_agent(a)
-        await self.stop_coordinator()
-        world_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await world_task
+        res = self.results(loop.time() - self.t_start)
+        res["wall_time_s"] = round(time.perf_counter() - self._wall0, 3)
+        res["field_table_wall_s"] = round(self._wall_prep, 3)
+        await self.teardown()
         return res
 
     # ---------------------------------------------------------------- evaluation
@@ -574,17 +600,23 @@ class Swarm:
         }
 
 
-def run_swarm(opts: SwarmOptions, localizer: Any = None) -> dict[str, Any]:
-    """Run one swarm to completion and return the results dict."""
-    if opts.realtime:
-        return asyncio.run(Swarm(opts, localizer).run())
+def run_on_loop(main: Any, realtime: bool = False) -> Any:
+    """Run coroutine ``main`` on a virtual-time loop (or a normal one if ``realtime``)."""
+    if realtime:
+        return asyncio.run(main)
     loop = VirtualTimeLoop()
     try:
         asyncio.set_event_loop(loop)
-        return loop.run_until_complete(Swarm(opts, localizer).run())
+        return loop.run_until_complete(main)
     finally:
         asyncio.set_event_loop(None)
         loop.close()
+
+
+def run_swarm(opts: SwarmOptions, localizer: Any = None) -> dict[str, Any]:
+    """Run one swarm to completion and return the results dict."""
+    res: dict[str, Any] = run_on_loop(Swarm(opts, localizer).run(), opts.realtime)
+    return res
 
 
 def dumps(res: dict[str, Any]) -> str:

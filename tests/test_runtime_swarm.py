@@ -1,0 +1,84 @@
+"""Runtime behaviour in the fake swarm (real agents, coordinator, signed UDP on 127.0.0.1, the
+simulated world), on the virtual-time loop.
+
+These tests are about the runtime — liveness, restarts, recovery, HAL errors — not about the
+magnetic localizer, so the nodes use a stand-in localizer that returns the world's true connector
+directions (``TruthLocalizer``, test-only).  The magnetic identification itself (bit frames in the
+simulated shell field, decoded from the sensor models) is the product code.  The integration test
+with the shipped ONNX localizer is ``tests/test_swarm_fig9.py``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from freesn_agent.ids import Side
+from freesn_agent.localizer.postprocess import Detections
+from freesn_sim.swarm import Swarm, SwarmOptions, run_on_loop
+from protocol import messages as pm
+
+
+class TruthLocalizer:
+    def __init__(self, swarm: Swarm, node: int) -> None:
+        self.w = swarm.world
+        self.node = node
+
+    def locate(self, readings: Any, dead: Any) -> Detections:
+        p = np.array([self.w.p_n(s, side) for s, side in self.w.connectors_on(self.node)])
+        p = p.reshape(-1, 3)
+        return Detections(p, np.ones(len(p)), np.zeros(len(p), dtype=np.int64))
+
+
+def _swarm(**kw: Any) -> Swarm:
+    return Swarm(SwarmOptions(scenario="fig9", **kw), localizer_factory=TruthLocalizer)
+
+
+def test_kill_restart_agent_and_coordinator_with_hal_errors() -> None:
+    async def main() -> dict[str, Any]:
+        sw = _swarm(loss=0.1, seed=3, hal_fail_rate=0.02)
+        await sw.setup()
+        out: dict[str, Any] = {}
+        try:
+            out["t_id"] = await sw.wait_for(sw.done, 40.0)
+            core = sw.coordinator.core
+            out["broadcasts"] = core.identifier.broadcasts
+            # every agent counted HAL errors in its health and kept running
+            out["hal_errors"] = {str(m): a.core.health.errors for m, a in sw.agents.items()}
+            await sw.wait_for(lambda: core.fusion_runs > 2, 5.0)
+
+            # kill node 3: noticed within 3 s, its connectors leave the topology
+            n3 = pm.ModuleId.node(3)
+            await sw.stop_agent(n3)
+            out["t_dead"] = await sw.wait_for(lambda: not core.registry.is_alive(n3), 5.0)
+            out["edges_without_3"] = {k: e.node for k, e in core.edges.items()}
+            # restart it (new boot epoch, fresh state): re-integrated
+            await sw.start_agent("node", 3)
+            out["t_back"] = await sw.wait_for(sw.done, 30.0)
+
+            # restart the coordinator on the same address: recovery from reports, no broadcast
+            await sw.stop_coordinator()
+            await sw.wait_for(lambda: False, 1.0)
+            await sw.start_coordinator()
+            core2 = sw.coordinator.core
+            out["t_recover"] = await sw.wait_for(sw.done, 10.0)
+            out["broadcasts_after_restart"] = core2.identifier.broadcasts
+            out["sources"] = {e.source for e in core2.edges.values()}
+            out["stats"] = sw.datagram_counts()
+        finally:
+            await sw.teardown()
+        return out
+
+    r = run_on_loop(main())
+    assert r["t_id"] is not None and r["t_id"] < 30.0
+    assert r["broadcasts"] > 0
+    assert all(v > 0 for v in r["hal_errors"].values()), r["hal_errors"]
+    assert r["t_dead"] is not None and r["t_dead"] <= 3.0
+    assert all(n != 3 for n in r["edges_without_3"].values())
+    assert (2, Side.LOWER) not in r["edges_without_3"]  # strut 2's lower side was on node 3
+    assert r["t_back"] is not None and r["t_back"] < 25.0
+    assert r["t_recover"] is not None and r["t_recover"] <= 5.0
+    assert r["broadcasts_after_restart"] == 0
+    assert r["sources"] == {pm.EdgeSource.RECOVERED}
+    assert r["stats"]["dropped"].get("injected_loss", 0) > 0
