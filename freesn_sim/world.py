@@ -414,11 +414,14 @@ class World:
         c.node = node_id
         self._topo = None
         if settle:
+            saved = (self._r.copy(), self._p.copy(), self._residual)
             try:
                 self.settle()
             except ValueError:
                 c.node = None
                 self._topo = None
+                self._r, self._p, self._residual = saved
+                self._q_cache = None
                 raise
 
     def _direction_to(self, strut_id: int, node_id: int) -> F64:
@@ -645,9 +648,11 @@ class World:
             if len(rot):
                 omega = self._solve_rates(t)
                 self._r[rot] = _exp_so3(omega * dt) @ self._r[rot]
+            integrated = (self._r.copy(), self._p.copy())
             res = self._project(t)
-            if res > self.closure_tol:
+            if res > self.closure_tol and moved:
                 # lifters whose length change the closure cannot absorb stall this step
+                self._r, self._p = integrated
                 attached = {(s, sd) for s, sd, _ in t.att}
                 for key, h_prev in moved:
                     c = self._conn[key]

@@ -398,9 +398,12 @@ def test_settle_rejects_impossible_closure() -> None:
     w.add_strut(1)
     w.place_strut(1, Side.LOWER, 1, np.array([1.0, 0.0, 0.0]), 0.0)
     w.attach(1, Side.LOWER, 1)
+    q0, p0 = w.q_w_s(1), w.strut_position(1)
     with pytest.raises(ValueError, match="cannot be closed"):
         w.attach(1, Side.UPPER, 2, tolerance=0.005)
     assert w.connection(1, Side.UPPER) is None
+    np.testing.assert_array_equal(w.q_w_s(1), q0)  # the failed attempt left no trace
+    np.testing.assert_array_equal(w.strut_position(1), p0)
 
 
 def test_fig9_free_structure_stays_closed_with_virtual_node() -> None:
