@@ -28,6 +28,20 @@ and its parametrisation are documented in ``freesn_sim/KINEMATICS.md``; in short
   magnet height ≤ ``attach_height``; an attached one detaches when raised to ≥ ``detach_height``.
 
 Everything is sans-IO: :meth:`World.step` takes ``dt`` and advances ``World.time``.
+
+Typical use (the filters, fusion and the fake swarm drive it like this)::
+
+    from freesn_agent.ids import Side
+    from freesn_sim.scenario import load_scenario
+
+    w = load_scenario("triangle").build_world(seed=0)
+    w.set_wheel_speeds(2, Side.LOWER, 0.5, 0.7)        # rad/s, Eq. 7 vehicle on node 1
+    w.set_magnet_height(3, Side.LOWER, -0.004)         # m, lengthens strut 3 at 0.87 mm/s
+    rep = w.step(0.01)                                  # StepReport: residual, slip, events
+    w.q_w_n(3), w.node_position(3), w.q_h_s(2), w.yaw_diff(2)   # ground truth
+    w.wheel_angles(2, Side.LOWER), w.slip(2, Side.LOWER)        # encoder truth vs slip
+    w.omega_s(2), w.specific_force_s(2)                         # IMU truth (body frame)
+    w.arrays(1)                                         # ArrayPose list for the field model
 """
 
 from __future__ import annotations

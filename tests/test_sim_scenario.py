@@ -230,3 +230,29 @@ def test_strut_with_no_connection_needs_a_pose() -> None:
         quat.rotate(w.q_w_s(2), [0.0, 0.0, 1.0]), [1.0, 0.0, 0.0], atol=1e-12
     )
     assert w.connection(2, Side.LOWER) is None
+
+
+def test_rotated_node_connections_follow_the_geometry() -> None:
+    d = _doc("triangle")
+    d["nodes"][2]["orientation_deg"] = [30.0, 10.0, -20.0]  # the top node, ZYX
+    w = parse_scenario(d, "ok.toml").build_world()
+    r = w.r_w_n(3)
+    np.testing.assert_allclose(
+        quat.euler_zyx(w.q_w_n(3)), np.radians([30.0, 10.0, -20.0]), atol=1e-12
+    )
+    for s, other in ((2, 1), (3, 2)):
+        u = w.node_position(other) - w.node_position(3)
+        np.testing.assert_allclose(r @ w.p_n(s, Side.UPPER), u / np.linalg.norm(u), atol=1e-9)
+    # H frame: yaw of the node, so the node's orientation in H has no yaw left
+    assert w.psi_h(3) == pytest.approx(math.radians(30.0))
+    assert quat.euler_zyx(w.q_h_n(3))[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_world_api_rejects_unknown_ids() -> None:
+    w = load_scenario("triangle").build_world()
+    with pytest.raises(ValueError, match="unknown node id 9"):
+        w.node_position(9)
+    with pytest.raises(ValueError, match="unknown strut id 9"):
+        w.set_wheel_speeds(9, Side.LOWER, 0.0, 0.0)
+    with pytest.raises(ValueError, match="kind must be"):
+        w.set_fixed("wheel", 1, True)
