@@ -42,7 +42,7 @@ def _run(w: World, seed: int) -> dict[str, float]:
     }
 
 
-def run() -> dict:
+def run() -> dict[str, object]:
     out: dict[str, object] = {}
     for name in list_scenarios():
         out[name] = _run(load_scenario(name).build_world(seed=0), seed=1)

@@ -296,7 +296,7 @@ def test_negative_magnet_height_lengthens_and_moves_top_node() -> None:
     w = load_scenario("triangle").build_world(seed=0)
     top0 = w.node_position(3)
     w.set_magnet_height(2, Side.LOWER, -0.005)
-    stalled = []
+    stalled: list[tuple[int, Side]] = []
     for _ in range(700):  # 0.87 mm/s: 5 mm in 5.75 s
         stalled += w.step(0.01).stalled
     assert not stalled
@@ -340,7 +340,9 @@ def test_ground_truth_frames_and_imu_truth() -> None:
     ]
     np.testing.assert_allclose(arrays[1].p_n, w.p_n(2, Side.LOWER))
     np.testing.assert_allclose(
-        vehicle_matrix(arrays[1].p_n, arrays[1].heading), w.r_n_v(2, Side.LOWER), atol=1e-12
+        vehicle_matrix(arrays[1].p_n, np.asarray(arrays[1].heading)),
+        w.r_n_v(2, Side.LOWER),
+        atol=1e-12,
     )
     assert arrays[1].variation.strut_id == 2
 
