@@ -4,26 +4,37 @@ Layers: :mod:`protocol.messages` (typed messages, module ids), :mod:`protocol.co
 layout, msgpack limits), :mod:`protocol.signing` (keys, HMAC tags, epochs, replay window),
 :mod:`protocol.link` (sans-IO link state machine), :mod:`protocol.aio` (asyncio endpoint),
 :mod:`protocol.faults` (seeded fault injection).
+
+The names below are re-exported lazily (PEP 562), so ``python -m protocol.signing`` and
+``from protocol import messages`` import nothing more than they need.
 """
 
-from .codec import MAX_DATAGRAM, VERSION, decode, encode
-from .errors import ProtocolError
-from .link import Link, LinkConfig
-from .messages import ModuleId, ModuleKind
-from .signing import EpochStore, SwarmKey, generate_key_file, load_key
+from __future__ import annotations
 
-__all__ = [
-    "MAX_DATAGRAM",
-    "VERSION",
-    "EpochStore",
-    "Link",
-    "LinkConfig",
-    "ModuleId",
-    "ModuleKind",
-    "ProtocolError",
-    "SwarmKey",
-    "decode",
-    "encode",
-    "generate_key_file",
-    "load_key",
-]
+import importlib
+from typing import Any
+
+_EXPORTS = {
+    "MAX_DATAGRAM": "codec",
+    "VERSION": "codec",
+    "decode": "codec",
+    "encode": "codec",
+    "ProtocolError": "errors",
+    "Link": "link",
+    "LinkConfig": "link",
+    "ModuleId": "messages",
+    "ModuleKind": "messages",
+    "EpochStore": "signing",
+    "SwarmKey": "signing",
+    "generate_key_file": "signing",
+    "load_key": "signing",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'protocol' has no attribute {name!r}")
+    return getattr(importlib.import_module(f".{mod}", __name__), name)

@@ -258,13 +258,14 @@ class ReplayWindow:
     counter ``top - i`` was accepted.  Counters more than ``size - 1`` behind ``top`` are refused.
     """
 
-    __slots__ = ("bits", "epoch", "size", "top")
+    __slots__ = ("_mask", "bits", "epoch", "size", "top")
 
     def __init__(self, epoch: int, size: int = REPLAY_WINDOW) -> None:
         if size < 1:
             raise ValueError("replay window size must be >= 1")
         self.epoch = epoch
         self.size = size
+        self._mask = (1 << size) - 1
         self.top = -1
         self.bits = 0
 
@@ -293,9 +294,7 @@ class ReplayWindow:
             self.bits = 0
         if counter > self.top:
             shift = counter - self.top
-            self.bits = (
-                ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
-            )
+            self.bits = ((self.bits << shift) | 1) & self._mask if shift < self.size else 1
             self.top = counter
         else:
             self.bits |= 1 << (self.top - counter)
