@@ -247,6 +247,7 @@ class Link:
         self._pending: dict[tuple[ModuleId, int], _Pending] = {}
         self._hb_targets: dict[ModuleId, Addr] = {}
         self._hb_deadline = now
+        self._live_deadline: float | None = None  # <= the earliest alive peer's timeout
         for m, e in (known_epochs or {}).items():
             self._peers[m] = Peer(m, ReplayWindow(e, self.config.replay_window))
 
@@ -346,13 +347,15 @@ class Link:
         rt = [p.deadline for p in self._pending.values() if p.deadline is not None]
         if rt:
             t["retransmit"] = min(rt)
-        lv = [p.last_seen for p in self._peers.values() if p.alive]
-        if lv:
-            t["liveness"] = min(lv) + self.config.peer_timeout_s
+        if self._live_deadline is not None:
+            t["liveness"] = self._live_deadline
         return t
 
     def next_timer(self) -> float | None:
-        """The earliest armed deadline, or ``None``; call :meth:`handle_timer` when it passed."""
+        """The earliest armed deadline, or ``None``; call :meth:`handle_timer` when it passed.
+
+        The liveness deadline is a lower bound (kept O(1) per datagram), so a timer may fire with
+        nothing to do; it is recomputed exactly then."""
         t = self.timers
         return min(t.values()) if t else None
 
@@ -383,11 +386,20 @@ class Link:
                 cfg.command_rto_s * cfg.command_backoff ** (p.tries - 1), cfg.command_rto_max_s
             )
             p.deadline = now + rto
-        for peer in self._peers.values():
-            if peer.alive and now - peer.last_seen >= cfg.peer_timeout_s:
-                peer.alive = False
-                self.stats.peers_down += 1
-                events.append(PeerDown(peer.module, peer.last_seen))
+        if self._live_deadline is not None and now >= self._live_deadline:
+            oldest: float | None = None
+            for peer in self._peers.values():
+                if not peer.alive:
+                    continue
+                if now - peer.last_seen >= cfg.peer_timeout_s:
+                    peer.alive = False
+                    self.stats.peers_down += 1
+                    events.append(PeerDown(peer.module, peer.last_seen))
+                elif oldest is None or peer.last_seen < oldest:
+                    oldest = peer.last_seen
+            # a lower bound of the next timeout: later datagrams only push real deadlines out,
+            # so next_timer() stays O(1) per datagram instead of a scan of every peer
+            self._live_deadline = None if oldest is None else oldest + cfg.peer_timeout_s
         return events
 
     # ------------------------------------------------------------------ receiving
@@ -457,6 +469,9 @@ class Link:
         if first:
             peer.alive = True
             st.peers_up += 1
+            dl = now + self.config.peer_timeout_s
+            if self._live_deadline is None or dl < self._live_deadline:
+                self._live_deadline = dl
             events.append(PeerUp(src, addr, epoch, restarted, prev_epoch))
         if isinstance(msg, Heartbeat):
             peer.health = msg.health

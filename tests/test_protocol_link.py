@@ -201,8 +201,10 @@ def test_heartbeats_and_peer_timeout_under_fake_clock() -> None:
     assert beats == 7  # t = 0, 0.5, ..., 3.0
     assert not downs and c.alive_peers() == [S3]
     # agent killed at t=3.0: noticed when 2 s pass without a datagram, not before
-    assert c.next_timer() == pytest.approx(5.0)
+    # (the liveness deadline is a cheap lower bound: it may fire early, with nothing to do)
+    assert 3.0 < c.next_timer() <= 5.0  # type: ignore[operator]
     assert c.handle_timer(4.99) == []
+    assert c.next_timer() == pytest.approx(5.0)
     evs = c.handle_timer(5.0)
     assert len(evs) == 1 and isinstance(evs[0], PeerDown) and evs[0].peer == S3
     assert c.alive_peers() == [] and c.stats.peers_down == 1
