@@ -49,6 +49,9 @@ class Notifier:
         try:
             if self._sock is None:
                 self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+                # never block the event loop: a manager that does not read (queue full) costs a
+                # counted error, not a stalled agent
+                self._sock.setblocking(False)
             self._sock.sendto(state.encode(), self._target())
         except OSError:
             self.errors += 1

@@ -164,9 +164,9 @@ class CoordinatorCore:
     def on_message(
         self, now: float, src: pm.ModuleId, msg: pm.Message, epoch: int = 0
     ) -> pm.CommandAck | None:
-        back = self.registry.seen(now, src, epoch)
-        if back:
-            self._log(now, f"{src} up")
+        if src.kind in (pm.ModuleKind.NODE, pm.ModuleKind.STRUT):  # clients are not modules
+            if self.registry.seen(now, src, epoch):
+                self._log(now, f"{src} up")
         if isinstance(msg, pm.Heartbeat):
             self.registry.health(src, msg.health)
         elif isinstance(msg, pm.NodeReport) and src.kind == pm.ModuleKind.NODE:

@@ -58,3 +58,14 @@ def test_env_and_missing_socket(monkeypatch: pytest.MonkeyPatch, tmp_path: Path)
     assert n.errors == 1
     monkeypatch.setenv("WATCHDOG_PID", "1")  # watchdog meant for another process
     assert Notifier().watchdog_interval is None
+
+
+def test_full_queue_never_blocks(tmp_path: Path) -> None:
+    path = str(tmp_path / "notify")
+    srv = _listen(path)
+    n = Notifier(address=path)
+    for _ in range(200):  # nobody reads: the datagram queue fills up
+        n.watchdog()
+    assert n.errors > 0 and n.sent + n.errors == 200
+    n.close()
+    srv.close()

@@ -1,0 +1,163 @@
+"""The real ``freesn coordinator`` process under a stand-in service manager: READY=1 once bound,
+WATCHDOG=1 while running, ``freesn status`` over the signed protocol, STOPPING=1 and exit 0 on
+SIGTERM.  Also the agent's config errors name the field."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from freesn_agent.config import parse_agent_config
+from freesn_agent.errors import ConfigError
+from protocol.signing import generate_key_file
+
+FREESN = [sys.executable, "-m", "freesn_agent.cli"]
+
+
+def _free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return int(port)
+
+
+def test_coordinator_process_notify_status_sigterm(tmp_path: Path) -> None:
+    key = tmp_path / "swarm.key"
+    generate_key_file(key)
+    port = _free_port()
+    cfg = tmp_path / "coordinator.toml"
+    cfg.write_text(
+        f'[coordinator]\nlisten = "127.0.0.1:{port}"\nkey_file = "{key}"\n'
+        f'epoch_file = "{tmp_path / "coord.epoch"}"\n'
+    )
+    sock_path = str(tmp_path / "notify")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(0.2)
+    got: list[bytes] = []
+    done = threading.Event()
+
+    def reader() -> None:  # a service manager reads its notify socket all the time
+        while not done.is_set():
+            with contextlib.suppress(TimeoutError):
+                got.append(srv.recv(4096))
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+
+    def wait_msg(pred: Any, within: float = 10.0) -> bytes:
+        t_end = time.monotonic() + within
+        while time.monotonic() < t_end:
+            for m in list(got):
+                if pred(m):
+                    return m
+            time.sleep(0.02)
+        raise AssertionError(f"no matching notification in {got[-5:]}")
+
+    env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="400000")
+    p = subprocess.Popen(
+        [*FREESN, "coordinator", "--config", str(cfg)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=open(tmp_path / "coord.err", "w"),
+    )
+    try:
+        ready = wait_msg(lambda m: m.startswith(b"READY=1"))
+        assert f"127.0.0.1', {port}".encode() in ready
+        assert got[0] == ready  # nothing before READY
+        wait_msg(lambda m: m == b"WATCHDOG=1")
+        st = subprocess.run(
+            [*FREESN, "status", "--coordinator", f"127.0.0.1:{port}", "--key", str(key), "--json"],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert st.returncode == 0, st.stderr
+        assert '"modules": []' in st.stdout and '"edges": []' in st.stdout
+        # a wrong key: the coordinator drops the query, status reports no answer (exit 2)
+        bad = tmp_path / "other.key"
+        generate_key_file(bad)
+        st2 = subprocess.run(
+            [
+                *FREESN,
+                "status",
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--key",
+                str(bad),
+                "--timeout",
+                "1",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
+        assert st2.returncode == 2 and "no complete answer" in st2.stderr
+        p.send_signal(signal.SIGTERM)
+        rc = p.wait(timeout=10)
+        assert rc == 0, p.stderr.read() if p.stderr else ""
+        wait_msg(lambda m: m == b"STOPPING=1", 2.0)
+    finally:
+        done.set()
+        th.join()
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+        srv.close()
+
+
+def test_agent_config_errors_name_the_field() -> None:
+    base = {
+        "agent": {"kind": "node", "id": 1, "coordinator": "127.0.0.1:7600"},
+        "magnetometer": {"backend": "sim"},
+        "imu": {"backend": "sim"},
+    }
+    assert parse_agent_config(base).me.num == 1
+    cases = [
+        ({"agent": {**base["agent"], "kind": "robot"}}, "agent.kind"),
+        ({"agent": {**base["agent"], "id": -1}}, "agent.id"),
+        ({"agent": {**base["agent"], "coordinator": "nowhere"}}, "agent.coordinator"),
+        ({"rates": {"localizer_hz": 0}}, "rates.localizer_hz"),
+        ({"identify": {"bit_rate": 50.0}}, "identify"),
+        ({"imu": {}}, "imu.backend"),
+    ]
+    for patch, field in cases:
+        with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+            parse_agent_config({**base, **patch})
+    strut = {
+        "agent": {"kind": "strut", "id": 300, "coordinator": "127.0.0.1:7600"},
+        "imu": {"backend": "sim"},
+        "wheels": {"backend": "sim"},
+        "lifter": {"backend": "sim"},
+    }
+    with pytest.raises(ConfigError, match="identify.id_bits"):
+        parse_agent_config(strut)
+
+
+def test_cli_agent_check_and_missing_file(tmp_path: Path) -> None:
+    root = Path(__file__).resolve().parents[1]
+    ok = subprocess.run(
+        [*FREESN, "agent", "--config", str(root / "deploy/examples/node-1.toml"), "--check"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert ok.returncode == 0 and "node 1" in ok.stdout
+    bad = subprocess.run(
+        [*FREESN, "agent", "--config", str(tmp_path / "nope.toml")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "cannot read" in bad.stderr
