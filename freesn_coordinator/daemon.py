@@ -164,9 +164,10 @@ class CoordinatorCore:
     def on_message(
         self, now: float, src: pm.ModuleId, msg: pm.Message, epoch: int = 0
     ) -> pm.CommandAck | None:
-        if src.kind in (pm.ModuleKind.NODE, pm.ModuleKind.STRUT):  # clients are not modules
-            if self.registry.seen(now, src, epoch):
-                self._log(now, f"{src} up")
+        # clients (freesn status) are not modules: they do not enter the registry
+        is_module = src.kind in (pm.ModuleKind.NODE, pm.ModuleKind.STRUT)
+        if is_module and self.registry.seen(now, src, epoch):
+            self._log(now, f"{src} up")
         if isinstance(msg, pm.Heartbeat):
             self.registry.health(src, msg.health)
         elif isinstance(msg, pm.NodeReport) and src.kind == pm.ModuleKind.NODE:

@@ -70,7 +70,7 @@ def test_coordinator_process_notify_status_sigterm(tmp_path: Path) -> None:
         [*FREESN, "coordinator", "--config", str(cfg)],
         env=env,
         stdout=subprocess.DEVNULL,
-        stderr=open(tmp_path / "coord.err", "w"),
+        stderr=subprocess.DEVNULL,
     )
     try:
         ready = wait_msg(lambda m: m.startswith(b"READY=1"))
@@ -141,7 +141,7 @@ def test_agent_config_errors_name_the_field() -> None:
         "wheels": {"backend": "sim"},
         "lifter": {"backend": "sim"},
     }
-    with pytest.raises(ConfigError, match="identify.id_bits"):
+    with pytest.raises(ConfigError, match=r"identify\.id_bits"):
         parse_agent_config(strut)
 
 
