@@ -274,7 +274,39 @@ class SwarmOptions:
     settle_after: float = 4.0  # s of fused, complete topology before stopping early
     stop_when_done: bool = True
     hal_fail_rate: float = 0.0
+    copies: int = 1  # > 1: that many disjoint copies of the scenario (benchmarks)
     extra: dict[str, Any] = field(default_factory=dict)
+
+
+def scenario_copies(name: str, copies: int, spacing: float = 0.6) -> Any:
+    """``copies`` disjoint copies of a shipped scenario side by side (x += ``spacing`` m each):
+    node and strut ids offset by 10 per copy (strut ids stay < 256 for the magnetic frame up to
+    25 copies).  For scaling benchmarks."""
+    import tomllib
+
+    from .scenario import _shipped, parse_scenario
+
+    doc = tomllib.loads(_shipped()[name].read_text(encoding="utf-8"))
+    out: dict[str, Any] = {
+        k: v for k, v in doc.items() if k not in ("nodes", "struts", "connections")
+    }
+    out["name"] = f"{name}x{copies}"
+    out["nodes"], out["struts"], out["connections"] = [], [], []
+    for c in range(copies):
+        off = 10 * c
+        for n in doc.get("nodes", []):
+            m = dict(n, id=n["id"] + off)
+            if "position" in m:
+                m["position"] = [m["position"][0] + spacing * c, *m["position"][1:]]
+            out["nodes"].append(m)
+        for st in doc.get("struts", []):
+            m = dict(st, id=st["id"] + off)
+            if "position" in m:
+                m["position"] = [m["position"][0] + spacing * c, *m["position"][1:]]
+            out["struts"].append(m)
+        for cn in doc.get("connections", []):
+            out["connections"].append(dict(cn, strut=cn["strut"] + off, node=cn["node"] + off))
+    return parse_scenario(out, f"{name}x{copies}")
 
 
 def default_cache_dir() -> str:
@@ -295,7 +327,11 @@ class Swarm:
         from .scenario import load_scenario
 
         self.opts = opts
-        self.scenario = load_scenario(opts.scenario)
+        self.scenario = (
+            load_scenario(opts.scenario)
+            if opts.copies <= 1
+            else scenario_copies(opts.scenario, opts.copies)
+        )
         self.world = self.scenario.build_world(seed=opts.seed)
         # the modules were assembled with their connected magnets at the identification rest
         # height (a fraction of a millimetre off the shell, where the field responds to the lifter)
@@ -312,7 +348,7 @@ class Swarm:
             swing=opts.swing,
             l_max=opts.l_max,
             cache_dir=opts.cache_dir or default_cache_dir(),
-            key_extra=f"{opts.scenario}:seed={opts.seed}",
+            key_extra=f"{opts.scenario}:x{opts.copies}:seed={opts.seed}",
         )
         self.key = SwarmKey(hashlib.sha256(f"freesn-swarm-{opts.seed}".encode()).digest(), 1)
         self.localizer_factory = localizer_factory
