@@ -70,6 +70,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.add_argument("--stuck", type=int, default=0, help="stuck sensors per sample")
     d.add_argument("--nodes", type=int, default=1, help="simulated nodes (sensor error sets)")
     d.add_argument("--no-shell", action="store_true", help="free space (no steel shell)")
+    d.add_argument(
+        "--l-max", type=int, default=160, help="shell model multipole order (default 160)"
+    )
+    d.add_argument(
+        "--coarse",
+        action="store_true",
+        help="coarse response tables (1/3 deg, 0.5-2 mm): fast smoke tests, ~1e-2 error",
+    )
     d.add_argument("--out", required=True, help="output .npz file")
     d.set_defaults(_run=run_dataset)
     s = sub.add_parser("describe", help="what the sensors see with a strut touching the node")
@@ -87,9 +95,26 @@ def run(args: argparse.Namespace) -> int:
     return int(args._run(args))
 
 
-def run_dataset(args: argparse.Namespace) -> int:
-    from .dataset import generate
+def coarse_grid() -> Any:
+    """The ``--coarse`` table grid."""
+    from .dataset import TableGrid
 
+    return TableGrid(
+        dtheta_fine=1.0,
+        dtheta_coarse=3.0,
+        dphi=3.0,
+        gap_segments=((0.001, 0.0005), (0.004, 0.001), (0.011, 0.002)),
+    )
+
+
+def run_dataset(args: argparse.Namespace) -> int:
+    from .dataset import TableGrid, generate
+    from .shell import ShellModel, ShellParams
+
+    if args.l_max < 8:
+        raise ConfigError(f"--l-max must be ≥ 8, got {args.l_max}")
+    shell: bool | ShellModel = False if args.no_shell else ShellModel(ShellParams(l_max=args.l_max))
+    tgrid = coarse_grid() if args.coarse else TableGrid()
     hr = None if args.heights is None else (args.heights[0] * 1e-3, args.heights[1] * 1e-3)
     t0 = time.perf_counter()
     d = generate(
@@ -101,9 +126,10 @@ def run_dataset(args: argparse.Namespace) -> int:
         height_range=hr,
         dead_sensors=args.dead,
         stuck_sensors=args.stuck,
-        shell=not args.no_shell,
+        shell=shell,
         n_nodes=args.nodes,
         variation_seed=args.variation_seed,
+        tgrid=tgrid,
     )
     save(args.out, d)
     dt = time.perf_counter() - t0

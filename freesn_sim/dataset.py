@@ -65,27 +65,45 @@ def attached_height_range(spec: ModuleSpec = SPEC) -> tuple[float, float]:
     return (spec.magnet_height_min, min(ATTACH_HEIGHT_MAX, spec.magnet_height_max))
 
 
+def _two_step_nodes(x_max: float, x_split: float, d1: float, d2: float) -> F64:
+    """Nodes 0, d1, …, x_split (step d1) then x_split + d2, …, x_max (step d2)."""
+    n1 = round(x_split / d1)
+    n2 = round((x_max - x_split) / d2)
+    out: F64 = np.concatenate([np.arange(n1) * d1, x_split + np.arange(n2 + 1) * d2])
+    return out
+
+
+def _two_step_index(x: F64, x_split: float, d1: float, d2: float) -> F64:
+    """Continuous index of ``x`` into :func:`_two_step_nodes`."""
+    n1 = round(x_split / d1)
+    out: F64 = np.where(x < x_split, x / d1, n1 + (x - x_split) / d2)
+    return out
+
+
 @dataclass(frozen=True)
 class TableGrid:
-    """Sampling of a :class:`ResponseTable` (angles in degrees, gap in m)."""
+    """Sampling of a :class:`ResponseTable`: θ (deg) fine near the array, coarse beyond; φ (deg)
+    uniform; gap (m) fine near contact, where saturation sets in, coarse beyond.
 
-    theta_fine_max: float = 60.0  # θ ≤ this at the fine step (the near field)
+    The defaults keep the table within ≈ 1e-3 of the direct model's largest sensor field
+    (``tests/test_sim_dataset.py``; ``bench/bench_sim_dataset.py`` reports the error).
+    """
+
+    theta_split: float = 60.0
     dtheta_fine: float = 0.5
-    dtheta_coarse: float = 1.0
-    dphi: float = 1.5
-    gap_max: float = 0.011  # Table I 10 mm + the height-offset tolerance
-    dgap: float = 0.0005
+    dtheta_coarse: float = 2.0
+    dphi: float = 2.0
+    # gap segments (end m, step m): saturation sets in sharply as the magnets approach the shell
+    gap_segments: tuple[tuple[float, float], ...] = (
+        (0.001, 0.000125),
+        (0.002, 0.00025),
+        (0.004, 0.0005),
+        (0.011, 0.001),  # Table I 10 mm + the height-offset tolerance
+    )
 
     @property
     def theta(self) -> F64:
-        n1 = round(self.theta_fine_max / self.dtheta_fine)
-        n2 = round((180.0 - self.theta_fine_max) / self.dtheta_coarse)
-        t = np.concatenate(
-            [
-                np.arange(n1) * self.dtheta_fine,
-                self.theta_fine_max + np.arange(n2 + 1) * self.dtheta_coarse,
-            ]
-        )
+        t = _two_step_nodes(180.0, self.theta_split, self.dtheta_fine, self.dtheta_coarse)
         out: F64 = np.deg2rad(t)
         return out
 
@@ -96,19 +114,17 @@ class TableGrid:
 
     @property
     def gap(self) -> F64:
-        out: F64 = (np.arange(round(self.gap_max / self.dgap) + 1) * self.dgap).astype(np.float64)
-        return out
+        nodes = [0.0]
+        for end, step in self.gap_segments:
+            n = max(1, round((end - nodes[-1]) / step))
+            nodes += list(nodes[-1] + (end - nodes[-1]) * np.arange(1, n + 1) / n)
+        return np.array(nodes)
 
     def theta_index(self, theta: F64) -> F64:
         """Continuous index into :attr:`theta` for angles ``theta`` (rad)."""
-        t = np.rad2deg(theta)
-        n1 = round(self.theta_fine_max / self.dtheta_fine)
-        out: F64 = np.where(
-            t < self.theta_fine_max,
-            t / self.dtheta_fine,
-            n1 + (t - self.theta_fine_max) / self.dtheta_coarse,
+        return _two_step_index(
+            np.rad2deg(theta), self.theta_split, self.dtheta_fine, self.dtheta_coarse
         )
-        return out
 
 
 class ResponseTable:
@@ -125,6 +141,9 @@ class ResponseTable:
         self.tgrid = tgrid
         self._flat = values.reshape(-1, 3)
         self.n_gap, self.n_theta, self.n_phi = values.shape[:3]
+        self._gap_nodes = tg_nodes = tgrid.gap
+        if len(tg_nodes) != self.n_gap or self.n_gap < 2:
+            raise ValueError("ResponseTable: values do not match the grid's gap nodes")
 
     @staticmethod
     def build(
@@ -160,7 +179,7 @@ class ResponseTable:
 
     def lookup(self, v: F64, gap: F64) -> F64:
         """Field ``(N, 3)`` (T, array frame) at unit directions ``v (N, 3)`` (array frame) and
-        gaps ``gap (N,)`` (m).  Bilinear in (θ, φ), cubic (Catmull-Rom) in the gap."""
+        gaps ``gap (N,)`` (m).  Bilinear in (θ, φ), cubic Hermite in the gap."""
         tg = self.tgrid
         theta = np.arccos(np.clip(v[:, 2], -1.0, 1.0))
         phi = np.arctan2(v[:, 1], v[:, 0])
@@ -171,21 +190,24 @@ class ResponseTable:
         ip = np.floor(up).astype(np.int64) % self.n_phi
         fp = up - np.floor(up)
         ip1 = (ip + 1) % self.n_phi
-        ug = np.clip(gap / tg.dgap, 0.0, self.n_gap - 1.0)
-        ig = np.clip(np.floor(ug).astype(np.int64), 0, self.n_gap - 2)
-        fg = ug - ig
-        # Catmull-Rom weights for gap nodes ig-1, ig, ig+1, ig+2 (clamped at the ends)
-        f2, f3 = fg * fg, fg * fg * fg
-        wg = (
-            0.5 * (-f3 + 2 * f2 - fg),
-            0.5 * (3 * f3 - 5 * f2 + 2),
-            0.5 * (-3 * f3 + 4 * f2 + fg),
-            0.5 * (f3 - f2),
-        )
+        gn = self._gap_nodes
+        ig = np.clip(np.searchsorted(gn, gap, side="right") - 1, 0, self.n_gap - 2)
+        # cubic Hermite on the non-uniform gap nodes with central-difference slopes
+        # (Catmull-Rom where the nodes are uniform); nodes ig-1, ig, ig+1, ig+2, clamped
+        i0, i1 = np.maximum(ig - 1, 0), ig
+        i2, i3 = ig + 1, np.minimum(ig + 2, self.n_gap - 1)
+        h = gn[i2] - gn[i1]
+        s = np.clip((np.clip(gap, 0.0, gn[-1]) - gn[i1]) / h, 0.0, 1.0)
+        s2, s3 = s * s, s * s * s
+        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
+        ca = h10 * h / (gn[i2] - gn[i0])
+        cb = h11 * h / (gn[i3] - gn[i1])
+        wg = (-ca, h00 - cb, h01 + ca, cb)
+        gidx = (i0, i1, i2, i3)
         nt, npz = self.n_theta, self.n_phi
         acc = np.zeros((len(v), 3))
-        for k, w in zip((-1, 0, 1, 2), wg, strict=True):
-            g = np.clip(ig + k, 0, self.n_gap - 1)
+        for g, w in zip(gidx, wg, strict=True):
             base_g = g * nt
             for dt, wt in ((0, 1.0 - ft), (1, ft)):
                 row = (base_g + it + dt) * npz

@@ -200,6 +200,12 @@ class ShellModel:
         """Field ``(..., n, 3)`` (T, computation frame) at points ``(n, 3)`` (m, comp. frame)."""
         pts = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
         r = np.linalg.norm(pts, axis=-1)
+        # the centre is a coordinate singularity only: evaluate 1 nm away, off the polar axis
+        tiny = r < 1e-9
+        if np.any(tiny):
+            pts = pts.copy()
+            pts[tiny] = 1e-9 * np.array([0.4242640687, 0.5656854249, 0.7071067812])
+            r = np.linalg.norm(pts, axis=-1)
         u = pts / r[:, None]
         z = np.clip(u[:, 2], -1.0, 1.0)
         st = np.sqrt(np.maximum(1.0 - z * z, 1e-300))
@@ -228,11 +234,9 @@ class ShellModel:
         """
         theta = np.asarray(theta, dtype=np.float64)
         phi = np.asarray(phi, dtype=np.float64)
-        z = np.cos(theta)
         st = np.sin(theta)
         lm = self.params.l_max
-        pd = assoc_legendre_p_all(lm, lm, z, norm=True, diff_n=1)
-        p, dp = pd[0][:, : lm + 1], pd[1][:, : lm + 1]  # (l, m, t)
+        p, dp = self._legendre_cached(theta)  # (l, m, t)
         f_r, f_t = self._radial_factors(np.array([radius / self.a]))
         m = np.arange(lm + 1)
         e = self._sm[:, None] * np.exp(1j * m[:, None] * phi[None, :])  # (m, k)
@@ -250,6 +254,19 @@ class ShellModel:
         phat = np.stack([-sP, cP, np.zeros_like(cP)], axis=-1)
         out: F64 = br[..., None] * rhat + bt[..., None] * that + bp[..., None] * phat
         return out
+
+    def _legendre_cached(self, theta: F64) -> tuple[F64, F64]:
+        """``(P̄, dP̄/dz)`` ``(L+1, L+1, t)`` at ``cos θ``, cached for the last θ grid."""
+        key = theta.tobytes()
+        cached = getattr(self, "_leg_cache", None)
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
+        lm = self.params.l_max
+        pd = assoc_legendre_p_all(lm, lm, np.cos(theta), norm=True, diff_n=1)
+        p = np.ascontiguousarray(pd[0][:, : lm + 1])
+        dp = np.ascontiguousarray(pd[1][:, : lm + 1])
+        self._leg_cache = (key, p, dp)
+        return p, dp
 
     def interior_field(
         self,
