@@ -85,6 +85,29 @@ def _link_cycle(msg: Message) -> Callable[[], object]:
     return cycle
 
 
+def _coordinator_receive_rate(msg: Message, peers: int = 100, n: int = 20_000) -> float:
+    """Receive-side rate of a coordinator link that follows ``peers`` senders (datagrams
+    pre-encoded, round-robin over the senders), timers serviced as an endpoint would."""
+    coord = Link(ModuleId.coordinator(), TEST_KEY, 1_765_000_000)
+    senders = [Link(ModuleId.node(i), TEST_KEY, 1_765_000_000 + i) for i in range(peers)]
+    dst = ModuleId.coordinator()
+    data: list[tuple[bytes, tuple[str, int]]] = []
+    for k in range(n):
+        s = senders[k % peers]
+        s.send(msg, ("127.0.0.1", 7600), dst)
+        ((d, _),) = s.datagrams_to_send(0.0)
+        data.append((d, ("127.0.0.1", 8000 + k % peers)))
+    t0 = time.process_time()
+    for k, (d, addr) in enumerate(data):
+        now = k * 1e-4
+        coord.receive_datagram(d, addr, now)
+        t = coord.next_timer()
+        if t is not None and t <= now:
+            coord.handle_timer(now)
+        coord.datagrams_to_send(now)
+    return n / (time.process_time() - t0)
+
+
 def run() -> dict[str, object]:
     nr = typical_node_report()
     hb = Heartbeat(12.5, Health(loop_hz=100.0))
@@ -113,6 +136,7 @@ def run() -> dict[str, object]:
         "link_node_report_msgs_per_s": round(link_nr),
         "codec_heartbeat_msgs_per_s": round(_rate(_codec_cycle(hb), n)),
         "codec_strut_report_msgs_per_s": round(_rate(_codec_cycle(sr), n)),
+        "coordinator_100_peers_receive_msgs_per_s": round(_coordinator_receive_rate(nr)),
         "target_msgs_per_s": TARGET,
         "meets_target": codec_nr >= TARGET,
         "clock": "process_time (CPU of this process, one thread)",

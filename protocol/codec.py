@@ -27,20 +27,22 @@ raises a :class:`~protocol.errors.ProtocolError` subclass whose ``reason`` is th
 
 from __future__ import annotations
 
+import hmac
 import struct
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import msgpack
 
 from .errors import (
     BadMagic,
+    BadTag,
     Malformed,
     MessageTooLarge,
     Oversized,
     ProtocolError,
     Truncated,
+    UnknownKey,
     UnknownType,
     Unsigned,
     UnsupportedVersion,
@@ -55,7 +57,7 @@ from .messages import (
     StateSnapshot,
     TopologyEdge,
 )
-from .signing import TAG_LEN, KeyRing, SwarmKey, as_keyring
+from .signing import TAG_LEN, KeyRing, SwarmKey
 
 MAGIC = b"FS"
 VERSION = 1
@@ -208,8 +210,7 @@ def decode_payload(mtype: int, payload: bytes | memoryview) -> Message:
     return cls.from_wire(wire)
 
 
-@dataclass(frozen=True, slots=True)
-class Decoded:
+class Decoded(NamedTuple):
     """Result of :func:`decode`."""
 
     src: ModuleId
@@ -224,7 +225,12 @@ def decode(data: bytes | bytearray | memoryview, key: SwarmKey | KeyRing) -> Dec
     """Parse, authenticate and decode one datagram -- *without* replay protection (that state
     lives in :class:`protocol.link.Link`).  Raises a :class:`ProtocolError` subclass."""
     f = parse_frame(data)
-    as_keyring(key).verify(f.key_id, f.signed, f.tag)
+    if isinstance(key, KeyRing):
+        key.verify(f.key_id, f.signed, f.tag)
+    elif f.key_id != key.key_id:
+        raise UnknownKey(f"no key with id {f.key_id}")
+    elif not hmac.compare_digest(key.tag(f.signed), f.tag):
+        raise BadTag("HMAC tag does not verify")
     try:
         src = ModuleId.from_packed(f.src)
         dst = ModuleId.from_packed(f.dst)
