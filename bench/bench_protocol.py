@@ -49,7 +49,7 @@ def typical_node_report() -> NodeReport:
     )
 
 
-def _rate(fn: Callable[[], object], n: int, reps: int = 5) -> float:
+def _rate(fn: Callable[[], object], n: int, reps: int = 15) -> float:
     best = float("inf")
     for _ in range(reps):
         t0 = time.process_time()
@@ -121,7 +121,7 @@ def run() -> dict[str, object]:
         (ModuleId.node(1), ModuleId.node(2)),
         (0.1, 0.2, 0.3, 0.4),
     )
-    n = 20_000
+    n = 5_000  # per repeat; best of 15 repeats (the machine is shared)
     size = len(
         encode(
             nr, src=ModuleId.node(1), dst=ModuleId.coordinator(), epoch=1, counter=1, key=TEST_KEY

@@ -38,6 +38,7 @@ from typing import Any
 from .codec import decode_payload, encode, parse_frame
 from .errors import DROP_REASONS, Malformed, Misaddressed, ProtocolError
 from .messages import (
+    ALL,
     AckStatus,
     Command,
     CommandAck,
@@ -233,6 +234,8 @@ class Link:
         if type(epoch) is not int or not 0 <= epoch <= 0xFFFF_FFFF:
             raise ValueError(f"epoch must be a u32, got {epoch!r}")
         self.me = me
+        self._me_packed = me.packed
+        self._kind_all = ModuleId(me.kind, ALL).packed
         self.epoch = epoch
         self.config = config or LinkConfig()
         self.stats = LinkStats()
@@ -416,17 +419,18 @@ class Link:
             st.received_bytes += len(data)
             f = parse_frame(data)
             self._keys.verify(f.key_id, f.signed, f.tag)
+            if f.src == self._me_packed:
+                raise Misaddressed("datagram claims to come from this module (reflected)")
+            fd = f.dst
+            if fd != self._me_packed and fd != self._kind_all and fd != 0xFFFF:
+                raise Misaddressed(f"addressed to {fd:#06x}, this is {self.me}")
             try:
                 src = ModuleId.from_packed(f.src)
-                dst = ModuleId.from_packed(f.dst)
+                dst = ModuleId.from_packed(fd)
             except ProtocolError as exc:
                 raise Malformed(f"header: {exc}") from None
             if src.is_broadcast:
                 raise Malformed("broadcast source id")
-            if src == self.me:
-                raise Misaddressed("datagram claims to come from this module (reflected)")
-            if not self.me.accepts(dst):
-                raise Misaddressed(f"addressed to {dst}, this is {self.me}")
             peer = self._peers.get(src)
             restarted = peer.window.check(f.epoch, f.counter) if peer is not None else False
             msg = decode_payload(f.type, f.payload)
