@@ -78,9 +78,14 @@ def test_tag_is_truncated_hmac() -> None:
     import hashlib
     import hmac
 
-    k = SwarmKey(bytes(range(32)))
     assert TAG_LEN == 16
-    assert k.tag(b"abc") == hmac.new(bytes(range(32)), b"abc", hashlib.sha256).digest()[:16]
+    for n in (32, 47, 64):
+        secret = bytes(range(100, 100 + n))
+        k = SwarmKey(secret)
+        for data in (b"", b"abc", bytes(1200), memoryview(b"xyz" * 50)):
+            assert k.tag(data) == hmac.new(secret, data, hashlib.sha256).digest()[:16]
+    k = SwarmKey(bytes(range(32)))
+    assert k == SwarmKey(bytes(range(32))) and hash(k) == hash(SwarmKey(bytes(range(32))))
     with pytest.raises(ValueError):
         SwarmKey(b"short")
 
