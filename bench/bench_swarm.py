@@ -1,8 +1,8 @@
 """Fake-swarm scaling: how many simulated modules one process keeps in real time.
 
 The swarm runs on the virtual-time loop (simulated time advances as fast as the CPU allows), so
-``realtime_factor = simulated seconds / wall seconds`` of the run (field-table preparation
-excluded): ≥ 1 means that many modules — every agent with its localizer at 20 Hz, filters at
+``realtime_factor = simulated seconds / CPU seconds`` of the run (field-table preparation
+excluded; CPU rather than wall time because the machine is shared): ≥ 1 means that many modules — every agent with its localizer at 20 Hz, filters at
 100 Hz, signed UDP on 127.0.0.1, the coordinator and the world — keep up with real time on one
 core.  Disjoint copies of ``fig9`` (11 modules each) give 11, 33, 66, 99 modules.  Target: 100.
 """
@@ -34,12 +34,14 @@ def run() -> dict[str, Any]:
         res = run_swarm(opts)
         wall = time.perf_counter() - t0
         run_wall = wall - res["field_table_wall_s"]
-        factor = res["sim_time_s"] / run_wall if run_wall > 0 else float("inf")
+        cpu = res["run_cpu_s"]
+        factor = res["sim_time_s"] / cpu if cpu > 0 else float("inf")
         rows.append(
             {
                 "modules": res["modules"],
                 "sim_time_s": res["sim_time_s"],
                 "run_wall_s": round(run_wall, 3),
+                "run_cpu_s": cpu,
                 "field_table_wall_s": res["field_table_wall_s"],
                 "realtime_factor": round(factor, 3),
                 "identified": res["identified"],

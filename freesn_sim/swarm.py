@@ -146,17 +146,12 @@ class SwarmWorldPort:
 
     # ---------------------------------------------------------------- field
     def _signature(self, node: int) -> tuple[Any, ...]:
+        """What fixes the node's field apart from magnet heights: the node's and its struts'
+        orientations (struts are radial, so these fix every p_n and heading), rounded."""
         w = self.world
-        parts: list[Any] = [tuple(np.round(w.r_w_n(node), 3).ravel())]
+        parts: list[Any] = [tuple(np.round(w.q_w_n(node), 4))]
         for sid, side in w.connectors_on(node):
-            parts.append(
-                (
-                    sid,
-                    int(side),
-                    tuple(np.round(w.p_n(sid, side), 4)),
-                    round(float(w.heading(sid, side)), 3),
-                )
-            )
+            parts.append((sid, int(side), tuple(np.round(w.q_w_s(sid), 4))))
         return tuple(parts)
 
     def _build(self, node: int, sig: tuple[Any, ...]) -> _NodeTable:
@@ -472,8 +467,11 @@ class Swarm:
         """Field tables, world loop, coordinator, then one agent per module."""
         loop = asyncio.get_running_loop()
         self._wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         self.port.prepare()
         self._wall_prep = time.perf_counter() - self._wall0
+        self._cpu_run0 = time.process_time()
+        self._cpu_prep = self._cpu_run0 - cpu0
         self.t_start = loop.time()
         self._world_task = asyncio.create_task(self._world_loop())
         await self.start_coordinator()
@@ -526,6 +524,7 @@ class Swarm:
         res = self.results(loop.time() - self.t_start)
         res["wall_time_s"] = round(time.perf_counter() - self._wall0, 3)
         res["field_table_wall_s"] = round(self._wall_prep, 3)
+        res["run_cpu_s"] = round(time.process_time() - self._cpu_run0, 3)
         await self.teardown()
         return res
 
