@@ -1,10 +1,11 @@
 """Fake-swarm scaling: how many simulated modules one process keeps in real time.
 
 The swarm runs on the virtual-time loop (simulated time advances as fast as the CPU allows), so
-``realtime_factor = simulated seconds / CPU seconds`` of the run (field-table preparation
-excluded; CPU rather than wall time because the machine is shared): ≥ 1 means that many modules — every agent with its localizer at 20 Hz, filters at
-100 Hz, signed UDP on 127.0.0.1, the coordinator and the world — keep up with real time on one
-core.  Disjoint copies of ``fig9`` (11 modules each) give 11, 33, 66, 99 modules.  Target: 100.
+``realtime_factor = simulated seconds / CPU seconds`` of the run (field tables excluded; CPU
+rather than wall time because the machine is shared).  ≥ 1 means that many modules — every
+agent with its localizer at 20 Hz and filters at 100 Hz, signed UDP on 127.0.0.1, the
+coordinator and the world — keep up with real time on one core.  Disjoint copies of ``fig9``
+(11 modules each) give 11, 33, 66, 99 modules.  Target: 100.
 """
 
 from __future__ import annotations
