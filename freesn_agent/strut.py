@@ -24,9 +24,11 @@ from numpy.typing import NDArray
 
 from protocol import messages as pm
 
+from .control.arc import ArcController
 from .filters.common import Status
 from .filters.strut import StrutFilter, z_meas_h
 from .filters.yaw import YawFilter, yaw_rate_input
+from .frames import tangent_basis
 from .identify import DEFAULT_FORMAT, BitEncoder, BitFrameFormat
 from .ids import Side
 from .spec import SPEC, ModuleSpec
@@ -44,6 +46,9 @@ class SideState:
     height_cmd: float = 0.0
     wheel_cmd: tuple[float, float] = (0.0, 0.0)
     wheel_until: float = -math.inf
+    # VehicleTarget (shortest-arc controller, Eq. 21-26): target z_V and optional heading axis
+    target: tuple[float, float, float] | None = None
+    target_heading: tuple[float, float, float] | None = None
     # latest report of the node this side sits on: (t, q_h_n, omega_n, p_n)
     node_q: tuple[float, float, float, float] | None = None
     node_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -87,6 +92,8 @@ class StrutCore:
         self.repeats = repeats  # frames per answer; a later broadcast starts a new answer
         self.filter = StrutFilter(spec=spec)
         self.yaw = YawFilter()
+        self.arc = ArcController(spec=spec)
+        self.targets_reached = 0
         self.health = StrutHealth()
         self.accel: F64 | None = None
         self.gyro: F64 = np.zeros(3)
@@ -246,6 +253,24 @@ class StrutCore:
                 return pm.CommandAck(msg.command_id or 1, pm.AckStatus.REJECTED, "out of range")
             self.sides[msg.side].height_cmd = msg.height_m
             return pm.CommandAck(msg.command_id or 1)
+        if isinstance(msg, pm.VehicleTarget):
+            ref = self.reference_side()
+            if ref is None or msg.side is not ref:
+                return pm.CommandAck(
+                    msg.command_id or 1, pm.AckStatus.REJECTED, "side is not on the reference node"
+                )
+            if msg.frame is not pm.TargetFrame.H:
+                return pm.CommandAck(msg.command_id or 1, pm.AckStatus.UNSUPPORTED, "frame N")
+            st = self.sides[msg.side]
+            st.target = msg.target
+            st.target_heading = None
+            if msg.heading is not None:
+                e1, e2 = tangent_basis(np.asarray(msg.target, dtype=np.float64))
+                hv = math.cos(msg.heading) * e1 + math.sin(msg.heading) * e2
+                st.target_heading = (float(hv[0]), float(hv[1]), float(hv[2]))
+            self.arc.reset()
+            st.wheel_until = -math.inf
+            return pm.CommandAck(msg.command_id or 1)
         if isinstance(msg, pm.WheelDrive):
             st = self.sides[msg.side]
             st.wheel_cmd = (msg.left_rad_s, msg.right_rad_s)
@@ -255,6 +280,7 @@ class StrutCore:
             for st in self.sides.values():
                 st.encoder = None
                 st.wheel_until = -math.inf
+                st.target = None
             return pm.CommandAck(msg.command_id or 1)
         if isinstance(msg, pm.Hello) and not msg.reply:
             caps = pm.Capability.ENCODER | pm.Capability.LIFTER | pm.Capability.VEHICLE
@@ -277,10 +303,22 @@ class StrutCore:
         return out
 
     def wheel_targets(self, now: float) -> dict[Side, tuple[float, float]]:
-        return {
-            s: (st.wheel_cmd if now < st.wheel_until else (0.0, 0.0))
-            for s, st in self.sides.items()
-        }
+        """Wheel speed targets (rad/s) per side: a running ``WheelDrive``, else the shortest-arc
+        controller (Sec. V-A) towards a ``VehicleTarget`` on the reference side, else 0.  The
+        speed loop (C's wheel PID) runs where the motors are: on the ESP32 / in the world."""
+        out: dict[Side, tuple[float, float]] = {}
+        for s, st in self.sides.items():
+            if now < st.wheel_until:
+                out[s] = st.wheel_cmd
+            elif st.target is not None and self.q_h_s is not None and s is self.reference_side():
+                cmd = self.arc.command(self.q_h_s, st.target, s, st.target_heading)
+                out[s] = (cmd.wheel_left, cmd.wheel_right)
+                if cmd.done:
+                    st.target = None
+                    self.targets_reached += 1
+            else:
+                out[s] = (0.0, 0.0)
+        return out
 
     def tick(self, now: float) -> None:
         if now - self._last_rep >= self.report_interval:
