@@ -83,7 +83,7 @@ class NodeCore:
         self.node_id = node_id
         self.coordinator = coordinator or pm.ModuleId.coordinator()
         self.localizer = localizer
-        self.tracker = Tracker()
+        self.tracker = Tracker(vanish_after_s=1.0)  # tolerate short localizer dropouts
         self.filter = NodeFilter()
         self.fmt = fmt
         self.decode_unknown = decode_unknown
