@@ -31,6 +31,7 @@ with per-strut ``weights`` (e.g. filter variances) it is the minimum spanning tr
 
 from __future__ import annotations
 
+import weakref
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -59,6 +60,7 @@ __all__ = [
     "ModuleEstimates",
     "build_plan",
     "fuse",
+    "plan_for",
 ]
 
 
@@ -309,6 +311,22 @@ def build_plan(
     return FusionPlan(version=topology.version, groups=tuple(groups))
 
 
+_PLAN_CACHE: weakref.WeakKeyDictionary[Topology, tuple[int, tuple[int, ...], FusionPlan]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def plan_for(topology: Topology, roots: Iterable[int] = ()) -> FusionPlan:
+    """:func:`build_plan` (breadth-first trees), cached until ``topology.version`` changes."""
+    key = tuple(roots)
+    hit = _PLAN_CACHE.get(topology)
+    if hit is not None and hit[0] == topology.version and hit[1] == key:
+        return hit[2]
+    plan = build_plan(topology, key)
+    _PLAN_CACHE[topology] = (topology.version, key, plan)
+    return plan
+
+
 # --------------------------------------------------------------------- estimates
 @dataclass(frozen=True, eq=False)
 class GroupArrays:
@@ -325,41 +343,45 @@ class GroupArrays:
 def gather(plan: GroupPlan, est: ModuleEstimates, spec: ModuleSpec = SPEC) -> GroupArrays:
     """Pull one group's estimates out of ``est`` (FusionError naming what is missing)."""
     n_s = len(plan.struts)
-    q_h_n = np.empty((len(plan.node_ids), 4))
-    for i, nid in enumerate(plan.node_ids):
-        try:
-            q_h_n[i] = est.q_h_n[nid]
-        except KeyError:
-            raise FusionError(f"q_h_n: no node orientation estimate for node {nid}") from None
-    q_h_s = np.empty((n_s, 4))
-    ref = np.empty(n_s, dtype=np.int64)
-    psi = np.zeros(n_s)
+    try:
+        q_h_n = np.array([est.q_h_n[nid] for nid in plan.node_ids], dtype=np.float64)
+    except KeyError:
+        nid = next(n for n in plan.node_ids if n not in est.q_h_n)
+        raise FusionError(f"q_h_n: no node orientation estimate for node {nid}") from None
+    try:
+        pairs = [est.q_h_s[sid] for sid in plan.struts]
+    except KeyError:
+        sid = next(s for s in plan.struts if s not in est.q_h_s)
+        raise FusionError(f"q_h_s: no strut orientation estimate for strut {sid}") from None
+    vidx = plan.vertex_index
+    ref = np.array([vidx.get(r, -1) for r, _ in pairs], dtype=np.int64)
+    bad = ~((ref == plan.lower) | (ref == plan.upper)) | (ref < 0)
+    bad[~bad] = ~plan.real[ref[~bad]]
+    if np.any(bad):
+        s = int(np.flatnonzero(bad)[0])
+        raise FusionError(
+            f"q_h_s: strut {plan.struts[s]} estimate refers to node {pairs[s][0]!r}, "
+            "which it is not attached to"
+        )
+    q_h_s = np.array([q for _, q in pairs], dtype=np.float64).reshape(n_s, 4)
+    psi = np.array([est.yaw_diff.get(sid, np.nan) for sid in plan.struts], dtype=np.float64)
+    missing = plan.two_ended & np.isnan(psi)
+    if np.any(missing):
+        sid = plan.struts[int(np.flatnonzero(missing)[0])]
+        raise FusionError(f"yaw_diff: no yaw difference estimate for strut {sid}")
+    psi[~plan.two_ended] = 0.0
     r_lo = np.full(n_s, spec.strut_reach)
     r_up = np.full(n_s, spec.strut_reach)
-    for s, sid in enumerate(plan.struts):
-        try:
-            rnode, q = est.q_h_s[sid]
-        except KeyError:
-            raise FusionError(f"q_h_s: no strut orientation estimate for strut {sid}") from None
-        vi = plan.vertex_index.get(rnode)
-        if vi is None or vi not in (plan.lower[s], plan.upper[s]) or not plan.real[vi]:
-            raise FusionError(
-                f"q_h_s: strut {sid} estimate refers to node {rnode!r}, which it is not attached to"
-            )
-        ref[s] = vi
-        q_h_s[s] = q
-        if plan.two_ended[s]:
-            try:
-                psi[s] = est.yaw_diff[sid]
-            except KeyError:
-                raise FusionError(f"yaw_diff: no yaw difference estimate for strut {sid}") from None
-        reach = est.strut_reach.get(sid)
-        if reach is not None:
+    if est.strut_reach:
+        for s, sid in enumerate(plan.struts):
+            reach = est.strut_reach.get(sid)
+            if reach is None:
+                continue
             if isinstance(reach, tuple | list):
                 r_lo[s], r_up[s] = float(reach[0]), float(reach[1])
             else:
                 r_lo[s] = r_up[s] = float(reach)
-    q_h_n = quat.normalize(q_h_n) if len(q_h_n) else q_h_n
+    q_h_n = quat.normalize(q_h_n.reshape(-1, 4)) if len(q_h_n) else np.zeros((0, 4))
     q_h_s = quat.normalize(q_h_s) if n_s else q_h_s
     return GroupArrays(q_h_n, q_h_s, ref, psi, r_lo, r_up)
 
@@ -419,19 +441,17 @@ def assemble(
     for plan, arr, theta, q_hr_s in plans:
         pos, q_hr_n, spos, _ = compose(plan, arr, theta, q_hr_s)
         roots.append(plan.root)
-        for i, nid in enumerate(plan.node_ids):
-            v = plan.node_index[i]
-            node_root[nid] = plan.root
-            node_position[nid] = pos[v]
-            node_orientation[nid] = q_hr_n[i]
-            node_yaw[nid] = float(theta[v])
-        for s, sid in enumerate(plan.struts):
-            strut_root[sid] = plan.root
-            strut_position[sid] = spos[s]
-            strut_orientation[sid] = q_hr_s[s]
-            if not plan.two_ended[s]:
-                free = plan.lower[s] if not plan.real[plan.lower[s]] else plan.upper[s]
-                free_end[sid] = pos[free]
+        nids, sids = plan.node_ids, plan.struts
+        node_root.update(dict.fromkeys(nids, plan.root))
+        node_position.update(zip(nids, pos[plan.node_index], strict=True))
+        node_orientation.update(zip(nids, q_hr_n, strict=True))
+        node_yaw.update(zip(nids, theta[plan.node_index].tolist(), strict=True))
+        strut_root.update(dict.fromkeys(sids, plan.root))
+        strut_position.update(zip(sids, spos, strict=True))
+        strut_orientation.update(zip(sids, q_hr_s, strict=True))
+        for s in np.flatnonzero(~plan.two_ended):
+            free = plan.lower[s] if not plan.real[plan.lower[s]] else plan.upper[s]
+            free_end[sids[s]] = pos[free]
     return ConfigurationEstimate(
         roots=tuple(roots),
         node_root=node_root,
@@ -450,11 +470,11 @@ def fuse(
 ) -> ConfigurationEstimate:
     """Alg. 1: every node's and strut's pose relative to its group root's H frame.
 
-    ``plan`` is a :class:`FusionPlan` (reuse it while the topology is unchanged) or a
-    :class:`Topology` (default roots, breadth-first trees).
+    ``plan`` is a :class:`FusionPlan` or a :class:`Topology` (default roots, breadth-first trees,
+    the plan cached per ``topology.version`` by :func:`plan_for`).
     """
     if isinstance(plan, Topology):
-        plan = build_plan(plan)
+        plan = plan_for(plan)
     parts = []
     for gp in plan.groups:
         arr = gather(gp, estimates, spec)

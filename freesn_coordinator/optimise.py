@@ -27,11 +27,18 @@ tree path root -> i, node orientations ``yaw(Θ_i) ⊗ H_i q_N_i``, node positio
 4. λ4, per two-ended strut: ``wrap(ψ̃_j − ψ_j)``.
 
 With λ = inverse variances this is the maximum-a-posteriori configuration under Gaussian filter
-errors.  The defaults use the noise of :mod:`.synthetic` (Table II: strut z 1.6°, ψ 3°) and treat
-the closures as near-hard (0.25° yaw, 1 mm position: the model error of a radial strut).
+errors (for λ3: a unit vector with central-angle RMS σ has variance σ²/2 along each of its two
+tangent axes, so λ3 = 2/σ²).  The defaults use the noise of :mod:`.synthetic` (Table II: strut z
+1.6°, ψ 3°) and treat the closures as near-hard (0.25° yaw, 1 mm position: the model error of a
+radial strut).
+
+*Coordinates.*  The solver works in ``y`` = (Θ_i of the non-root nodes, ψ̃ of the chords): for a
+tree strut ψ̃_j = Θ_upper − Θ_lower, a linear bijection with the tree ψ̃, so objective and optimum are
+exactly Eq. 20's, but a cycle's yaw closure telescopes to three terms (ψ̃_chord − Θ_b + Θ_a) and a
+z prior touches one yaw instead of the whole tree path (measured: 3-4x less fill in the factor).
 
 *Solver.*  Residuals and the Jacobian are analytic: ∂z̃/∂δ = [−ỹ, x̃] (columns of R(q̃)),
-∂(R_z(Θ) ẑ)/∂Θ = e_z × R_z(Θ) ẑ, ∂Θ/∂ψ̃ = the sparse tree path matrix.  Each LM step solves the
+∂(R_z(Θ) ẑ)/∂Θ = e_z × R_z(Θ) ẑ, ∂ψ̃/∂y a constant sparse matrix.  Each LM step solves the
 damped normal equations ``(JᵀJ + μ diag(JᵀJ)) δ = −Jᵀr`` with a sparse LU (SuperLU,
 scipy.sparse.linalg.splu; JᵀJ is symmetric positive definite and SuperLU with a symmetric ordering
 is the fastest factorisation available in scipy without CHOLMOD), μ adapted as in Nielsen (1999).
@@ -42,6 +49,7 @@ start); struts without a previous value start from Alg. 1.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,8 +69,8 @@ from .fusion import (
     GroupPlan,
     ModuleEstimates,
     assemble,
-    build_plan,
     gather,
+    plan_for,
     strut_orientations,
     vertex_yaw,
 )
@@ -86,11 +94,13 @@ class OptimiseParams:
 
     lambda1: float = 1.0 / math.radians(0.25) ** 2
     lambda2: float = 1.0 / 0.001**2
-    lambda3: float = 1.0 / math.radians(1.6) ** 2
+    lambda3: float = 2.0 / math.radians(1.6) ** 2  # σ²/2 per tangent axis of a unit vector
     lambda4: float = 1.0 / math.radians(3.0) ** 2
     max_iterations: int = 30
-    tolerance: float = 1e-8  # stop when the step's largest component (rad) is below this
-    relative_tolerance: float = 1e-12  # or when the cost decreases by less than this fraction
+    tolerance: float = 1e-7  # stop when the step's largest component (rad) is below this
+    relative_tolerance: float = 1e-10  # or when the cost decreases by less than this fraction
+    reuse_factorisation: bool = True  # reuse the last factor near the optimum (see _solve_lm)
+    reuse_below: float = 0.5  # ... once a step lowers the cost by less than this fraction
     initial_damping: float = 1e-6
 
 
@@ -131,22 +141,46 @@ class OptimisationResult:
 
 
 # ----------------------------------------------------------------- group problem
-class _GroupProblem:
-    """Eq. 20 for one group: residuals, analytic sparse Jacobian, manifold retraction."""
+class _Structure:
+    """The plan-only part of Eq. 20 (index maps, ∂ψ̃/∂y, cycle incidence), cached per GroupPlan."""
 
-    def __init__(self, plan: GroupPlan, arr: GroupArrays, params: OptimiseParams) -> None:
+    def __init__(self, plan: GroupPlan) -> None:
         self.plan = plan
-        self.arr = arr
         n_s = len(plan.struts)
+        n_v = len(plan.vertices)
         self.n_s = n_s
-        self.psi_struts = np.flatnonzero(plan.two_ended)
+        self.psi_struts = np.flatnonzero(plan.two_ended)  # strut positions with a ψ̃
         self.n_psi = len(self.psi_struts)
         col_of = np.full(n_s, -1, dtype=np.int64)
         col_of[self.psi_struts] = np.arange(self.n_psi)
-        self.col_of = col_of
-        self.path_psi = plan.path[:, self.psi_struts].tocsr()  # Θ = path_psi @ ψ̃
-        self.length = arr.reach_lower + arr.reach_upper
-        self.z_meas = quat.rotate(arr.q_h_s, E_Z) if n_s else np.zeros((0, 3))  # ẑ in H_i
+        self.col_of = col_of  # strut position -> row of ψ̃
+        # yaw coordinates y: Θ of real non-root vertices, then ψ̃ of the chords
+        th_vert = np.flatnonzero(plan.real & (plan.parent >= 0))
+        chords = np.arange(plan.n_tree, n_s)  # chords always join two real nodes
+        self.n_th = len(th_vert)
+        self.n_y = self.n_th + len(chords)
+        th_col = np.full(n_v, -1, dtype=np.int64)
+        th_col[th_vert] = np.arange(self.n_th)
+        self.th_col = th_col
+        self.chords = chords
+        self.T = sp.csr_matrix(
+            (np.ones(self.n_th), (th_vert, np.arange(self.n_th))), shape=(n_v, self.n_y)
+        )
+        rows: list[int] = []
+        cols: list[int] = []
+        vals: list[float] = []
+        for r, s in enumerate(self.psi_struts):
+            if s >= plan.n_tree:
+                rows.append(r)
+                cols.append(self.n_th + int(s) - plan.n_tree)
+                vals.append(1.0)
+                continue
+            for v, sign in ((plan.upper[s], 1.0), (plan.lower[s], -1.0)):
+                if th_col[v] >= 0:
+                    rows.append(r)
+                    cols.append(int(th_col[v]))
+                    vals.append(sign)
+        self.M = sp.csr_matrix((vals, (rows, cols)), shape=(self.n_psi, self.n_y))
         cr: list[int] = []
         cs: list[int] = []
         cd: list[float] = []
@@ -159,37 +193,96 @@ class _GroupProblem:
         self.cyc_row = np.asarray(cr, dtype=np.int64)
         self.cyc_strut = np.asarray(cs, dtype=np.int64)
         self.cyc_dir = np.asarray(cd, dtype=np.float64)
-        self.C_psi = sp.csr_matrix(
+        c_psi = sp.csr_matrix(
             (self.cyc_dir, (self.cyc_row, col_of[self.cyc_strut])), shape=(self.n_c, self.n_psi)
         )
+        self.C = (c_psi @ self.M).tocsr()  # Σ dir ψ̃ per cycle in y: telescopes to 3 terms
+        self.C.eliminate_zeros()
+        self.n_x = self.n_y + 2 * n_s
+        self.n_r = self.n_c + 3 * self.n_c + 3 * n_s + self.n_psi
+        # index patterns of the Jacobian blocks
+        r2 = 3 * self.cyc_row[:, None, None] + np.arange(3)[None, :, None]
+        c2 = self.n_y + 2 * self.cyc_strut[:, None, None] + np.arange(2)[None, None, :]
+        self.r2, self.c2 = (a.ravel() for a in np.broadcast_arrays(r2, c2))
+        s_idx = np.arange(n_s)
+        r3 = 3 * s_idx[:, None, None] + np.arange(3)[None, :, None]
+        c3 = self.n_y + 2 * s_idx[:, None, None] + np.arange(2)[None, None, :]
+        self.r3, self.c3 = (a.ravel() for a in np.broadcast_arrays(r3, c3))
+
+
+_STRUCTURES: weakref.WeakKeyDictionary[GroupPlan, _Structure] = weakref.WeakKeyDictionary()
+
+
+class _GroupProblem(_Structure):
+    """Eq. 20 for one group: residuals, analytic sparse Jacobian, manifold retraction.
+
+    State ``(y, q)``: ``y`` = (Θ of the non-root real vertices, ψ̃ of the chords) and ``q`` (S, 4)
+    the strut orientations in H_r.  ψ̃ = ``M @ y`` (tree struts: Θ_upper − Θ_lower), Θ = ``T @ y``.
+    """
+
+    def __init__(self, plan: GroupPlan, arr: GroupArrays, params: OptimiseParams) -> None:
+        st = _STRUCTURES.get(plan)
+        if st is None:
+            st = _STRUCTURES[plan] = _Structure(plan)
+        self.__dict__.update(st.__dict__)  # shared read-only structure
+        self.arr = arr
+        n_s = self.n_s
+        self.length = arr.reach_lower + arr.reach_upper
+        self.z_meas = quat.rotate(arr.q_h_s, E_Z) if n_s else np.zeros((0, 3))  # ẑ in H_i
         self.w = np.sqrt([params.lambda1, params.lambda2, params.lambda3, params.lambda4])
         self.k_cycle = np.zeros(self.n_c)
-        self.n_x = self.n_psi + 2 * n_s
-        # row offsets of the four residual blocks
-        self.o2 = self.n_c
-        self.o3 = self.o2 + 3 * self.n_c
-        self.o4 = self.o3 + 3 * n_s
-        self.n_r = self.o4 + self.n_psi
+        self.ref_col = self.th_col[arr.ref]  # −1 when the reference node is the root
+        # the Jacobian's COO pattern, blocks in residual order; its CSR layout is computed once
+        o2, o3, o4 = self.n_c, 4 * self.n_c, 4 * self.n_c + 3 * n_s
+        c_rows = np.repeat(np.arange(self.n_c), np.diff(self.C.indptr))
+        m_rows = np.repeat(np.arange(self.n_psi), np.diff(self.M.indptr))
+        has = np.flatnonzero(self.ref_col >= 0)
+        rows = np.concatenate(
+            [c_rows, o2 + self.r2, o3 + self.r3,
+             o3 + (3 * has[:, None] + np.arange(3)).ravel(), o4 + m_rows]
+        )  # fmt: skip
+        cols = np.concatenate(
+            [self.C.indices, self.c2, self.c3, np.repeat(self.ref_col[has], 3), self.M.indices]
+        )
+        self.v1 = self.w[0] * self.C.data
+        self.v4 = self.w[3] * self.M.data
+        order = sp.csr_matrix(
+            (np.arange(1.0, len(rows) + 1.0), (rows, cols)), shape=(self.n_r, self.n_x)
+        )
+        self.pattern = (order.indices, order.indptr, order.data.astype(np.int64) - 1)
 
-    # state = (psi (n_psi,), q (S, 4))
-    def set_cycle_integers(self, psi: F64) -> None:
-        self.k_cycle = np.round((self.C_psi @ psi) / TWO_PI)
+    def y_from_psi(self, psi_full: F64) -> F64:
+        """Coordinates y of per-strut yaws ``psi_full`` (S,): Alg. 1's Θ, then the chords' ψ."""
+        theta = self.plan.path @ psi_full
+        th = np.empty(self.n_th)
+        mask = self.th_col >= 0
+        th[self.th_col[mask]] = theta[mask]
+        return np.concatenate([th, psi_full[self.chords]])
 
-    def theta(self, psi: F64) -> F64:
-        out: F64 = self.path_psi @ psi
+    def psi(self, y: F64) -> F64:
+        """ψ̃ (n_psi,) of the two-ended struts, in ``psi_struts`` order."""
+        out: F64 = self.M @ y
         return out
 
-    def residual(self, psi: F64, q: F64) -> tuple[F64, F64, F64, F64]:
+    def theta(self, y: F64) -> F64:
+        """Θ (V,) of every vertex (0 at the root)."""
+        out: F64 = self.T @ y
+        return out
+
+    def set_cycle_integers(self, y: F64) -> None:
+        self.k_cycle = np.round((self.C @ y) / TWO_PI)
+
+    def residual(self, y: F64, q: F64) -> tuple[F64, F64, F64, F64]:
         """Unweighted residual blocks r1 (C,), r2 (C,3), r3 (S,3), r4 (P,)."""
         z = quat.rotate(q, E_Z)
-        r1 = self.C_psi @ psi - TWO_PI * self.k_cycle
+        r1 = self.C @ y - TWO_PI * self.k_cycle
         r2 = np.zeros((self.n_c, 3))
         np.add.at(r2, self.cyc_row, (self.cyc_dir * self.length[self.cyc_strut])[:, None]
                   * z[self.cyc_strut])  # fmt: skip
-        th = self.theta(psi)[self.arr.ref]
+        th = self.theta(y)[self.arr.ref]
         zp = quat.rotate(quat.yaw_quat(th), self.z_meas)  # Alg. 1: H_r ẑ = R_z(Θ_i) H_i ẑ
         r3 = z - zp
-        r4 = _wrap(psi - self.arr.psi[self.psi_struts])
+        r4 = _wrap(self.psi(y) - self.arr.psi[self.psi_struts])
         return r1, r2, r3, r4
 
     def stacked(self, blocks: tuple[F64, F64, F64, F64]) -> F64:
@@ -197,55 +290,32 @@ class _GroupProblem:
         w = self.w
         return np.concatenate([w[0] * r1, w[1] * r2.ravel(), w[2] * r3.ravel(), w[3] * r4])
 
-    def jacobian(self, psi: F64, q: F64) -> sp.csr_matrix:
+    def jacobian(self, y: F64, q: F64) -> sp.csr_matrix:
+        """Weighted Jacobian (n_r, n_x) of :meth:`stacked` w.r.t. (y, δ), CSR."""
         w = self.w
-        n_psi, n_s = self.n_psi, self.n_s
+        n_s = self.n_s
         rmat = quat.to_matrix(q)
         tangent = np.stack([-rmat[:, :, 1], rmat[:, :, 0]], axis=-1)  # (S,3,2) ∂z̃/∂δ
-        blocks = []
-        # block 1: yaw closure, ∂/∂ψ̃ = dir
-        j1 = sp.hstack([w[0] * self.C_psi, sp.csr_matrix((self.n_c, 2 * n_s))])
-        blocks.append(j1)
         # block 2: position closure, ∂/∂δ_j = dir L_j [−ỹ, x̃]
-        vals = (w[1] * self.cyc_dir * self.length[self.cyc_strut])[:, None, None] * tangent[
+        v2 = (w[1] * self.cyc_dir * self.length[self.cyc_strut])[:, None, None] * tangent[
             self.cyc_strut
         ]
-        rows = 3 * self.cyc_row[:, None, None] + np.arange(3)[None, :, None]
-        cols = n_psi + 2 * self.cyc_strut[:, None, None] + np.arange(2)[None, None, :]
-        rows, cols = np.broadcast_arrays(rows, cols)
-        j2 = sp.csr_matrix(
-            (vals.ravel(), (rows.ravel(), cols.ravel())), shape=(3 * self.n_c, self.n_x)
-        )
-        blocks.append(j2)
         # block 3: strut z prior: ∂/∂δ_j = [−ỹ, x̃];  ∂/∂Θ_i = −e_z × R_z(Θ_i) ẑ
-        s_idx = np.arange(n_s)
-        rows = 3 * s_idx[:, None, None] + np.arange(3)[None, :, None]
-        cols = n_psi + 2 * s_idx[:, None, None] + np.arange(2)[None, None, :]
-        rows, cols = np.broadcast_arrays(rows, cols)
-        j3z = sp.csr_matrix(
-            ((w[2] * tangent).ravel(), (rows.ravel(), cols.ravel())), shape=(3 * n_s, self.n_x)
-        )
-        th = self.theta(psi)[self.arr.ref]
+        th = self.theta(y)[self.arr.ref]
         zp = quat.rotate(quat.yaw_quat(th), self.z_meas)
-        g = -w[2] * np.stack([-zp[:, 1], zp[:, 0], np.zeros(n_s)], axis=-1)  # −e_z × zp
-        a = sp.csr_matrix(
-            (g.ravel(), (np.arange(3 * n_s), np.repeat(self.arr.ref, 3))),
-            shape=(3 * n_s, len(self.plan.vertices)),
+        g = -w[2] * np.stack([-zp[:, 1], zp[:, 0], np.zeros(n_s)], axis=-1)
+        vals = np.concatenate(
+            [self.v1, v2.ravel(), (w[2] * tangent).ravel(), g[self.ref_col >= 0].ravel(), self.v4]
         )
-        j3p = sp.hstack([a @ self.path_psi, sp.csr_matrix((3 * n_s, 2 * n_s))])
-        blocks.append(j3z + j3p)
-        # block 4: ψ prior
-        j4 = sp.hstack([w[3] * sp.identity(n_psi, format="csr"), sp.csr_matrix((n_psi, 2 * n_s))])
-        blocks.append(j4)
-        return sp.vstack(blocks, format="csr")
+        indices, indptr, perm = self.pattern
+        return sp.csr_matrix((vals[perm], indices, indptr), shape=(self.n_r, self.n_x))
 
-    def retract(self, psi: F64, q: F64, dx: F64) -> tuple[F64, F64]:
-        n_psi = self.n_psi
-        d = dx[n_psi:].reshape(-1, 2)
+    def retract(self, y: F64, q: F64, dx: F64) -> tuple[F64, F64]:
+        n_y = self.n_y
+        d = dx[n_y:].reshape(-1, 2)
         rv = np.concatenate([d, np.zeros((len(d), 1))], axis=1)
-        q_new = quat.mul(q, quat.from_rotvec(rv))
-        q_new = quat.normalize(q_new)
-        return psi + dx[:n_psi], q_new
+        q_new = quat.normalize(quat.mul(q, quat.from_rotvec(rv)))
+        return y + dx[:n_y], q_new
 
 
 def _wrap(a: F64) -> F64:
@@ -263,10 +333,15 @@ def _factor(a: sp.csc_matrix) -> spla.SuperLU:
 
 
 def _solve_lm(
-    prob: _GroupProblem, psi: F64, q: F64, params: OptimiseParams
+    prob: _GroupProblem, y: F64, q: F64, params: OptimiseParams
 ) -> tuple[F64, F64, float, float, int, bool]:
-    """Levenberg–Marquardt on the manifold; returns (psi, q, cost0, cost, iterations, converged)."""
-    r = prob.stacked(prob.residual(psi, q))
+    """Levenberg–Marquardt on the manifold; returns (y, q, cost0, cost, iterations, converged).
+
+    Near the optimum (the last accepted step lowered the cost by less than ``reuse_below``) the
+    previous factorisation is reused for the next step (a chord-Newton step with the new
+    gradient); a step it fails to improve is recomputed with a fresh factorisation.
+    """
+    r = prob.stacked(prob.residual(y, q))
     cost = 0.5 * float(r @ r)
     cost0 = cost
     mu = params.initial_damping
@@ -274,40 +349,49 @@ def _solve_lm(
     converged = False
     it = 0
     if prob.n_x == 0:
-        return psi, q, cost0, cost, 0, True
+        return y, q, cost0, cost, 0, True
+    lu: spla.SuperLU | None = None
+    reuse = False
     for it in range(1, params.max_iterations + 1):  # noqa: B007
-        jac = prob.jacobian(psi, q)
+        jac = prob.jacobian(y, q)
         jt = jac.T.tocsr()
-        hess = (jt @ jac).tocsc()
         grad = jt @ r
-        diag = hess.diagonal()
-        diag = np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0))
         while True:
-            lhs = (hess + sp.diags(mu * diag, format="csc")).tocsc()
-            dx = -_factor(lhs).solve(grad)
-            psi_new, q_new = prob.retract(psi, q, dx)
-            r_new = prob.stacked(prob.residual(psi_new, q_new))
+            fresh = lu is None or not reuse
+            if fresh:
+                hess = (jt @ jac).tocsc()
+                diag = hess.diagonal()
+                diag = np.maximum(diag, 1e-12 * max(float(diag.max()), 1.0))
+                lu = _factor((hess + sp.diags(mu * diag, format="csc")).tocsc())
+            assert lu is not None
+            dx = -lu.solve(grad)
+            y_new, q_new = prob.retract(y, q, dx)
+            r_new = prob.stacked(prob.residual(y_new, q_new))
             cost_new = 0.5 * float(r_new @ r_new)
-            pred = -float(dx @ grad) - 0.5 * float(dx @ (hess @ dx))
+            jdx = jac @ dx
+            pred = -float(dx @ grad) - 0.5 * float(jdx @ jdx)  # Gauss–Newton model decrease
             rho = (cost - cost_new) / pred if pred > 0 else -1.0
+            step = float(np.max(np.abs(dx)))
             if rho > 0:
-                psi, q, r = psi_new, q_new, r_new
-                small = float(np.max(np.abs(dx))) < params.tolerance
-                rel = (cost - cost_new) <= params.relative_tolerance * max(cost, 1e-300)
-                cost = cost_new
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                if small or rel:
-                    converged = True
+                decrease = (cost - cost_new) / max(cost, 1e-300)
+                y, q, r, cost = y_new, q_new, r_new, cost_new
+                if fresh:
+                    mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
+                converged = step < params.tolerance or decrease <= params.relative_tolerance
+                reuse = params.reuse_factorisation and decrease < params.reuse_below
                 break
+            if not fresh:
+                reuse = False  # retry this step with a fresh factorisation
+                continue
             mu *= nu
             nu *= 2.0
-            if mu > 1e12 or float(np.max(np.abs(dx))) < params.tolerance:
-                converged = float(np.max(np.abs(dx))) < params.tolerance
+            if mu > 1e12 or step < params.tolerance:
+                converged = step < params.tolerance
                 break
         if converged or mu > 1e12:
             break
-    return psi, q, cost0, cost, it, converged
+    return y, q, cost0, cost, it, converged
 
 
 # ------------------------------------------------------------------ public API
@@ -337,7 +421,7 @@ class Optimiser:
     ) -> OptimisationResult:
         """Optimise every group of ``plan`` (Eq. 20); see :class:`OptimisationResult`."""
         if isinstance(plan, Topology):
-            plan = build_plan(plan)
+            plan = plan_for(plan)
         parts = []
         cycles: list[CycleResidual] = []
         yaw_out: dict[int, float] = {}
@@ -347,27 +431,29 @@ class Optimiser:
         for gp in plan.groups:
             arr = gather(gp, estimates, self.spec)
             prob = _GroupProblem(gp, arr, self.params)
-            psi_meas = arr.psi[prob.psi_struts].copy()
-            theta0 = vertex_yaw(gp, arr.psi)
-            q_tree = strut_orientations(arr, theta0)
-            prob.set_cycle_integers(psi_meas)
-            init_blocks = prob.residual(psi_meas, q_tree)
-            psi = psi_meas.copy()
-            q = q_tree.copy()
+            y_meas = prob.y_from_psi(arr.psi)
+            q_tree = strut_orientations(arr, vertex_yaw(gp, arr.psi))
+            prob.set_cycle_integers(y_meas)
+            init_blocks = prob.residual(y_meas, q_tree)
+            y, q = y_meas, q_tree.copy()
             if warm_start:
+                psi_warm = arr.psi.copy()
                 for s, sid in enumerate(gp.struts):
-                    if sid in self._q:
-                        q[s] = self._q[sid]
-                    col = prob.col_of[s]
-                    if col >= 0 and sid in self._psi:
-                        # keep the warm value on the branch of the measurement
-                        psi[col] = psi_meas[col] + _wrap(np.array(self._psi[sid] - psi_meas[col]))
-            psi, q, cost0, cost, it, conv = _solve_lm(prob, psi, q, self.params)
+                    prev_q = self._q.get(sid)
+                    if prev_q is not None:
+                        q[s] = prev_q
+                    prev = self._psi.get(sid)
+                    if prev is not None and gp.two_ended[s]:
+                        psi_warm[s] = prev
+                # the warm values, on the branch of the measurements
+                psi_warm = arr.psi + _wrap(psi_warm - arr.psi)
+                y = prob.y_from_psi(psi_warm)
+            y, q, cost0, cost, it, conv = _solve_lm(prob, y, q, self.params)
             c0 += cost0
             c1 += cost
             iters = max(iters, it)
             ok = ok and conv
-            final_blocks = prob.residual(psi, q)
+            final_blocks = prob.residual(y, q)
             for c, cyc in enumerate(gp.cycles):
                 cycles.append(
                     CycleResidual(
@@ -379,9 +465,8 @@ class Optimiser:
                         position_final=final_blocks[1][c].copy(),
                     )
                 )
-            psi_full = arr.psi.copy()
-            psi_full[prob.psi_struts] = psi
-            theta = vertex_yaw(gp, psi_full)
+            theta = prob.theta(y)
+            psi_opt = prob.psi(y)
             # output strut orientation: Alg. 1's yaw(Θ̃_i) ⊗ H_i q_S turned minimally onto z̃
             q_pred = strut_orientations(arr, theta)
             if len(q_pred):
@@ -390,12 +475,10 @@ class Optimiser:
                 q_out = quat.mul(quat.from_two_vectors(z_pred, z_opt), q_pred)
             else:
                 q_out = q_pred
-            for s, sid in enumerate(gp.struts):
-                self._q[sid] = q[s].copy()
-                col = prob.col_of[s]
-                if col >= 0:
-                    self._psi[sid] = float(psi[col])
-                    yaw_out[sid] = float(_wrap(np.array(psi[col])))
+            self._q.update(zip(gp.struts, q.copy(), strict=True))
+            two_ids = [gp.struts[s] for s in prob.psi_struts]
+            self._psi.update(zip(two_ids, psi_opt.tolist(), strict=True))
+            yaw_out.update(zip(two_ids, _wrap(psi_opt).tolist(), strict=True))
             parts.append((gp, arr, theta, q_out))
         return OptimisationResult(
             estimate=assemble(parts),

@@ -210,20 +210,20 @@ def test_analytic_jacobian_matches_finite_differences(rng: np.random.Generator) 
     gp = plan.groups[0]
     arr = gather(gp, noisy_estimates(exact_estimates(truth), rng))
     prob = _GroupProblem(gp, arr, OptimiseParams())
-    psi = arr.psi[prob.psi_struts] + rng.normal(0, 0.05, prob.n_psi)
+    y = prob.y_from_psi(arr.psi) + rng.normal(0, 0.05, prob.n_y)
     q = strut_orientations(arr, vertex_yaw(gp, arr.psi))
-    prob.set_cycle_integers(psi)
-    jac = prob.jacobian(psi, q)
+    prob.set_cycle_integers(y)
+    jac = prob.jacobian(y, q)
     assert sp.issparse(jac)
     dense = jac.toarray()
-    r0 = prob.stacked(prob.residual(psi, q))
+    r0 = prob.stacked(prob.residual(y, q))
     h = 1e-7
     num = np.empty_like(dense)
     for k in range(prob.n_x):
         dx = np.zeros(prob.n_x)
         dx[k] = h
-        p1, q1 = prob.retract(psi, q, dx)
-        p2, q2 = prob.retract(psi, q, -dx)
+        p1, q1 = prob.retract(y, q, dx)
+        p2, q2 = prob.retract(y, q, -dx)
         num[:, k] = (prob.stacked(prob.residual(p1, q1)) - prob.stacked(prob.residual(p2, q2))) / (
             2 * h
         )

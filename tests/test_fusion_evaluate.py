@@ -1,0 +1,63 @@
+"""``freesn eval fusion`` on the simulator's triangle (Table IV shape), shortened."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from freesn_agent import quat
+from freesn_agent.cli import main
+from freesn_coordinator.evaluate import (
+    EvalConfig,
+    evaluate,
+    world_estimates,
+    world_topology,
+    world_truth,
+)
+from freesn_coordinator.fusion import build_plan, fuse
+from freesn_coordinator.synthetic import NoiseModel
+from freesn_sim.scenario import load_scenario
+
+
+def test_world_estimates_are_exact_for_alg1() -> None:
+    """Noise-free world estimates reproduce the world's node poses (≤ 1e-9 m) on both paths."""
+    w = load_scenario("triangle").build_world(seed=3)
+    topo = world_topology(w)
+    est = world_estimates(w, topo)
+    for weights in ({1: 0.5, 2: 0.0, 3: 1.0}, {1: 0.0, 2: 1.0, 3: 0.0}):
+        ce = fuse(build_plan(topo, roots=[1], weights=weights), est)
+        for n in (2, 3):
+            p, q = world_truth(w, 1, n)
+            assert np.linalg.norm(ce.node_position[n] - p) <= 1e-9
+            assert quat.geodesic_angle(ce.node_orientation[n], q) <= 1e-9
+
+
+def test_table_iv_shape_short_run() -> None:
+    res = evaluate(EvalConfig(seed=1, max_time_s=12.0, sample_s=0.2))
+    assert res["estimates_source"] in ("filters", "truth+noise")
+    assert res["samples"] == 60
+    for row in ("left_path", "right_path", "optimised"):
+        assert set(res[row]) == {"position_rms_mm", "orientation_rms_deg"}
+        assert 0.0 < res[row]["position_rms_mm"] < 50.0
+    best = min(res["left_path"]["position_rms_mm"], res["right_path"]["position_rms_mm"])
+    assert res["optimised"]["position_rms_mm"] < 0.9 * best
+    worst_o = max(res["left_path"]["orientation_rms_deg"], res["right_path"]["orientation_rms_deg"])
+    assert res["optimised"]["orientation_rms_deg"] < worst_o
+
+
+def test_noise_free_evaluation_is_exact() -> None:
+    res = evaluate(
+        EvalConfig(seed=2, max_time_s=3.0, sample_s=0.5, noise=NoiseModel(0.0, 0.0, 0.0, 0.0))
+    )
+    for row in ("left_path", "right_path", "optimised"):
+        assert res[row]["position_rms_mm"] <= 1e-6
+        assert res[row]["orientation_rms_deg"] <= 1e-6
+
+
+def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["eval", "fusion", "--json", "--max-time", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"left_path", "right_path", "optimised", "estimates_source"} <= set(out)
+    assert main(["eval", "fusion", "--max-time", "-1"]) == 2
