@@ -161,3 +161,80 @@ def test_cli_agent_check_and_missing_file(tmp_path: Path) -> None:
         timeout=60,
     )
     assert bad.returncode == 2 and "cannot read" in bad.stderr
+
+
+def test_agent_process_survives_missing_hardware(tmp_path: Path) -> None:
+    """A strut agent whose ESP32 port does not exist keeps running: READY, heartbeats with the
+    bus errors in its health (seen by the coordinator via ``freesn status``), clean SIGTERM."""
+    key = tmp_path / "swarm.key"
+    generate_key_file(key)
+    cport, aport = _free_port(), _free_port()
+    (tmp_path / "c.toml").write_text(
+        f'[coordinator]\nlisten = "127.0.0.1:{cport}"\nkey_file = "{key}"\n'
+    )
+    (tmp_path / "s.toml").write_text(
+        f'[agent]\nkind = "strut"\nid = 5\nlisten = "127.0.0.1:{aport}"\n'
+        f'coordinator = "127.0.0.1:{cport}"\nkey_file = "{key}"\n'
+        f'epoch_file = "{tmp_path / "s.epoch"}"\n'
+        '[imu]\nbackend = "serial"\nport = "/dev/freesn-no-such-tty"\n'
+        '[wheels]\nbackend = "serial"\nport = "/dev/freesn-no-such-tty"\n'
+        '[lifter]\nbackend = "serial"\nport = "/dev/freesn-no-such-tty"\n'
+    )
+    sock_path = str(tmp_path / "notify")
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    srv.bind(sock_path)
+    srv.settimeout(15.0)
+    coord = subprocess.Popen(
+        [*FREESN, "coordinator", "--config", str(tmp_path / "c.toml")],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    agent = subprocess.Popen(
+        [*FREESN, "agent", "--config", str(tmp_path / "s.toml")],
+        env=dict(os.environ, NOTIFY_SOCKET=sock_path),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert srv.recv(4096).startswith(b"READY=1")
+        st: dict[str, Any] = {}
+        t_end = time.monotonic() + 20
+        while time.monotonic() < t_end:
+            r = subprocess.run(
+                [
+                    *FREESN,
+                    "status",
+                    "--coordinator",
+                    f"127.0.0.1:{cport}",
+                    "--key",
+                    str(key),
+                    "--json",
+                ],
+                capture_output=True,
+                text=True,
+                timeout=30,
+            )
+            if r.returncode == 0:
+                import json
+
+                st = json.loads(r.stdout)
+                mods = {m["module"]: m for m in st["modules"]}
+                if "strut:5" in mods and mods["strut:5"]["faults"]:
+                    break
+            time.sleep(0.5)
+        mods = {m["module"]: m for m in st["modules"]}
+        assert mods["strut:5"]["alive"] and mods["strut:5"]["status"] == "DEGRADED"
+        assert agent.poll() is None  # still running
+        agent.send_signal(signal.SIGTERM)
+        assert agent.wait(timeout=10) == 0
+        assert srv.recv(4096) == b"STOPPING=1"
+    finally:
+        for p in (agent, coord):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=5)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+        srv.close()

@@ -114,8 +114,9 @@ class Mlx90393Array:
         self.lsb = np.array([xy * scale, xy * scale, z * scale])
         self.t_conv = conversion_time(self.dig_filt, self.osr)
         self.bad_sensors = 0
-        factory = bus_factory or _open_bus
-        self._bus = {n: factory(n) for n in sorted({s[0] for s in self.sensors})}
+        self._factory = bus_factory or _open_bus
+        self._bus: dict[int, Any] = {}  # opened lazily: a missing bus is a retried HalError
+        self._bus_ids = sorted({s[0] for s in self.sensors})
         self._needs_init = [True] * self.n_sensors
         self.errors = 0
         self._sleep = time.sleep
@@ -141,7 +142,13 @@ class Mlx90393Array:
         for reg, val in ((0, reg0), (2, reg2)):
             self._xfer(bus, addr, [CMD_WR, (val >> 8) & 0xFF, val & 0xFF, reg << 2], 1)
 
+    def _open(self) -> None:
+        for n in self._bus_ids:
+            if n not in self._bus:
+                self._bus[n] = self._factory(n)
+
     def read(self) -> F64:
+        self._open()
         out = np.full((self.n_sensors, 3), np.nan)
         started = [False] * self.n_sensors
         bus_ok: dict[int, bool] = dict.fromkeys(self._bus, False)
@@ -198,10 +205,13 @@ class Mpu6050:
         self.dlpf = _int(cfg, "dlpf", 0, 6, 3, where)
         self.acc_lsb = G0 / (16384.0 / 2**self.afs)  # m/s² per LSB
         self.gyro_lsb = np.deg2rad(1.0 / (131.0 / 2**self.fs))  # rad/s per LSB
-        self._bus = (bus_factory or _open_bus)(self.bus_n)
+        self._factory = bus_factory or _open_bus
+        self._bus: Any = None  # opened lazily (retried on the next read when it fails)
         self._ready = False
 
     def _setup(self) -> None:
+        if self._bus is None:
+            self._bus = self._factory(self.bus_n)
         who = self._bus.read_byte_data(self.addr, MPU_WHO_AM_I)
         if who & 0x7E != 0x68:
             raise HalError(f"MPU6050 {self.bus_n}:{self.addr:#04x}: WHO_AM_I {who:#04x}")
@@ -226,7 +236,8 @@ class Mpu6050:
         return ImuSample(acc, gyro)
 
     def close(self) -> None:
-        self._bus.close()
+        if self._bus is not None:
+            self._bus.close()
 
 
 KINDS = {"magnetometer": Mlx90393Array, "imu": Mpu6050}

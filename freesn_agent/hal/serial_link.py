@@ -65,6 +65,8 @@ class Esp32Link:
 
     def __init__(self, port: Any, timeout: float) -> None:
         self.port = port
+        self.device = ""
+        self.baudrate = 0
         self.timeout = timeout
         self.bad_lines = 0
         self.remote_errors: list[str] = []
@@ -81,30 +83,37 @@ class Esp32Link:
             raise ConfigError(f"{where}.baudrate: a positive integer is required")
         with cls._lock:
             if dev not in cls._links:
-                port = cfg.get("_port")  # tests hand in a port-like object
-                if port is None:
-                    import serial
-
-                    try:
-                        port = serial.Serial(dev, baudrate=baud, timeout=0.05)
-                    except (OSError, serial.SerialException) as exc:
-                        raise HalError(f"cannot open {dev}: {exc}") from exc
-                cls._links[dev] = Esp32Link(port, float(cfg.get("timeout", 0.2)))
+                link = Esp32Link(cfg.get("_port"), float(cfg.get("timeout", 0.2)))
+                link.device, link.baudrate = dev, baud
+                cls._links[dev] = link
             return cls._links[dev]
 
+    def _ensure_open(self) -> Any:
+        """The port, opened on first use; a failure is a HalError retried on the next call."""
+        if self.port is None:
+            import serial
+
+            try:
+                self.port = serial.Serial(self.device, baudrate=self.baudrate, timeout=0.05)
+            except (OSError, serial.SerialException) as exc:
+                raise HalError(f"cannot open {self.device}: {exc}") from exc
+        return self.port
+
     def send(self, body: str) -> None:
+        port = self._ensure_open()
         try:
-            self.port.write(frame(body))
+            port.write(frame(body))
         except OSError as exc:
             raise HalError(f"ESP32 link write: {exc}") from exc
 
     def poll(self) -> None:
         """Send ``Q`` and read lines until both ``S`` and ``I`` arrived (or timeout → HalError)."""
         self.send("Q")
+        port = self._ensure_open()
         got_s = got_i = False
         for _ in range(64):
             try:
-                line = self.port.readline()
+                line = port.readline()
             except OSError as exc:
                 raise HalError(f"ESP32 link read: {exc}") from exc
             if not line:
