@@ -12,6 +12,10 @@ import numpy as np
 
 
 def run() -> dict:
+    import magpylib
+
+    threads = magpylib.defaults.threads
+    magpylib.defaults.threads = 1  # one core, as the budgets are stated
     with tempfile.TemporaryDirectory() as tmp:
         os.environ["FREESN_SIM_CACHE"] = tmp  # fresh cache: measure the build
         from freesn_agent.grid import grid
@@ -24,9 +28,9 @@ def run() -> dict:
         ds._MEM_CACHE.clear()
         shell = ShellModel()
         var = StrutVariation.draw(0, 0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         table = ds.response_table(var, Side.LOWER, shell)
-        build_s = time.perf_counter() - t0
+        build_s, build_cpu = time.perf_counter() - t0, time.process_time() - c0
         ds.response_table(var, Side.UPPER, shell)
 
         ds.generate(2000, strut_ids=[0], seed=0, shell=shell)  # warm up
@@ -65,8 +69,10 @@ def run() -> dict:
         summed = sum(model.field_at_sensors([q]) for q in poses)
         inter = float(np.max(np.abs(both - summed)))
         os.environ.pop("FREESN_SIM_CACHE", None)
+    magpylib.defaults.threads = threads
     return {
         "table_build_s": round(build_s, 2),
+        "table_build_cpu_s": round(build_cpu, 2),
         "table_mb": round(table.values.nbytes / 1e6, 1),
         # wall-clock rates depend on what else runs on the 2 shared cores; the CPU-time rates
         # are what one core delivers to this process

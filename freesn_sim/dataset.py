@@ -500,3 +500,42 @@ def generate(
         dead=dead,
         meta=meta,
     )
+
+
+class TableFieldModel:
+    """Fast stand-in for :class:`freesn_sim.field.NodeFieldModel` (same ``field_at_sensors``).
+
+    Superposes the single-array :class:`ResponseTable` of each array (built on first use per
+    strut connector, cached as above) plus T_1 × the earth's field.  It leaves out the interaction
+    of arrays through the shell's saturation (≤ 0.1 % of the field for arrays ≥ 56° apart,
+    PHYSICS.md) and costs ≈ 0.1 ms per array instead of ≈ 1 s.
+    """
+
+    def __init__(
+        self,
+        spec: ModuleSpec = SPEC,
+        shell: bool | ShellModel = True,
+        earth_field_w: Sequence[float] = tuple(EARTH_FIELD_W),
+        tgrid: TableGrid | None = None,
+    ) -> None:
+        self.spec = spec
+        if shell is True:
+            self.shell: ShellModel | None = ShellModel(spec=spec)
+        elif shell is False:
+            self.shell = None
+        else:
+            self.shell = shell
+        self.earth_field_w = np.asarray(earth_field_w, dtype=np.float64).reshape(3)
+        self.tgrid = tgrid or TableGrid()
+        self._t1 = float(self.shell.T[1]) if self.shell is not None else 1.0
+
+    def field_at_sensors(self, arrays: Sequence[ArrayPose], R_w_n: F64 | None = None) -> F64:
+        """Field ``(42, 3)`` (T, NODE frame) at the sensors, incl. the earth's field."""
+        be = self.earth_field_w if R_w_n is None else np.asarray(R_w_n).T @ self.earth_field_w
+        out = np.broadcast_to(self._t1 * be, (42, 3)).copy()
+        sites = grid().sites
+        for pose in arrays:
+            table = response_table(pose.variation, pose.side, self.shell, self.spec, self.tgrid)
+            R = pose.R_n_v()
+            out += table.lookup(sites @ R, np.full(42, pose.gap())) @ R.T
+        return out
