@@ -28,7 +28,7 @@ def test_fig9_identified_exactly_under_loss() -> None:
 
 
 def test_swarm_cli_json(capsys) -> None:  # type: ignore[no-untyped-def]
-    rc = main(["swarm", "--scenario", "fig9", "--seed", "2", "--json"])
+    rc = main(["swarm", "--scenario", "fig9", "--seed", "1", "--json"])  # same field tables
     out = json.loads(capsys.readouterr().out)
     assert rc == 0 and out["identified"] is True
     for k in (
