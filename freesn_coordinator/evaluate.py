@@ -13,14 +13,20 @@ previous sample).  Errors against the world's truth: node position Euclidean err
 node orientation geodesic error (RMS, °) — of node 3, the only moving node, as the paper's node
 marker; the node centre stands for the marker.
 
-Estimate sources (``estimates_source`` in the JSON):
+Estimate sources (``estimates_source`` in the JSON; ``--source``, default ``auto``):
 
-* ``"filters"``: the module filters of :mod:`freesn_agent.filters` (node, strut, yaw-difference)
-  run on simulated IMU, wheel encoders and magnetic localisation — used when they are installed
-  and importable with the interface this module expects;
+* ``"filters"`` (``auto`` when :mod:`freesn_agent.filters` imports): the module filters run on the
+  world's simulated sensors (:class:`FilterBank`: node filters on MPU6050-like IMUs, strut filters
+  on strut IMU + encoder rates + 20 Hz magnetic localisation with a per-node bias field and white
+  noise, yaw-difference Kalman filters on both nodes' localisation); the first ``settle_s`` are
+  not scored.  The filters' H frames have their own yaw, so each estimate is turned into the
+  world's H_r by the root's yaw offset (:func:`align_to_world`) before scoring;
 * ``"truth+noise"``: the world's exact estimates (``q_h_n``, ``q_h_s``, ``yaw_diff``, reaches)
   perturbed by :class:`freesn_coordinator.synthetic.NoiseModel` (Table II strut accuracy,
   documented assumptions for the node filter and ψ), independently at every sample.
+
+Localisation here is the filters package's ``truth+noise`` localisation model, not the GCN
+localizer on the simulated field (that pipeline is evaluated by ``freesn eval localizer``).
 """
 
 from __future__ import annotations
@@ -62,6 +68,7 @@ class EvalConfig:
     sample_s: float = 0.1
     dwell_s: float | None = None  # per waypoint; default: the scenario's
     max_time_s: float = 120.0
+    settle_s: float = 3.0  # filters: not scored while they converge from their first samples
     noise: NoiseModel = field(default_factory=NoiseModel)
     params: OptimiseParams = field(default_factory=OptimiseParams)
 
@@ -101,9 +108,9 @@ def world_truth(world: Any, root: int, node: int) -> tuple[F64, F64]:
     return p, quat.mul(q_r, world.q_w_n(node))
 
 
-def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_sample: Callable[[Any], None]) -> int:
+def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_step: Callable[[Any, int], None]) -> int:
     """Run the scenario's motions (all vehicles towards waypoint k together), calling
-    ``on_sample(world)`` every ``sample_s``; returns the number of samples."""
+    ``on_step(world, k)`` after every step k = 1, 2, ...; returns the number of steps."""
     from freesn_agent.control.arc import ArcController
 
     motions = list(scenario.motions)
@@ -113,8 +120,7 @@ def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_sample: Callable[[Any]
     ctl = [ArcController() for _ in motions]
     nodes = [world.connection(m.strut, m.side) for m in motions]
     dwell = cfg.dwell_s if cfg.dwell_s is not None else max(m.dwell_s for m in motions)
-    every = max(1, round(cfg.sample_s / cfg.dt))
-    k = wp = samples = 0
+    k = wp = 0
     t_wp = 0.0
     while wp < n_wp and k * cfg.dt < cfg.max_time_s:
         done = True
@@ -130,10 +136,122 @@ def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_sample: Callable[[Any]
             t_wp = 0.0
             for c in ctl:
                 c.reset()
-        if k % every == 0:
-            on_sample(world)
-            samples += 1
-    return samples
+        on_step(world, k)
+    return k
+
+
+class FilterBank:
+    """The module filters of :mod:`freesn_agent.filters` running on the simulated world's sensors.
+
+    Per node a :class:`~freesn_agent.filters.node.NodeFilter` on a noisy MPU6050
+    (:class:`~freesn_agent.filters.plant.ImuNoise`); per strut a
+    :class:`~freesn_agent.filters.strut.StrutFilter` on its IMU, its reference vehicle's encoder
+    rates and the magnetic localisation of its reference node
+    (:class:`~freesn_agent.filters.plant.LocalizationNoise`: a smooth per-node bias field plus white
+    noise, at 20 Hz); per two-ended strut a :class:`~freesn_agent.filters.yaw.YawFilter` (Eq. 16-19)
+    fed with both nodes' localisation of the strut and the relative rates of Eq. 17.  Each filter
+    defines its own H frame yaw; :func:`align_to_world` removes the root's gauge before scoring.
+    """
+
+    def __init__(self, world: Any, topo: Topology, rng: np.random.Generator, loc_every: int = 5):
+        from freesn_agent.filters.node import NodeFilter
+        from freesn_agent.filters.plant import ImuNoise, LocalizationNoise
+        from freesn_agent.filters.strut import StrutFilter
+        from freesn_agent.filters.yaw import YawFilter
+
+        self.world, self.topo, self.loc_every = world, topo, loc_every
+        self.nodes = topo.nodes()
+        self.struts = topo.struts()
+        self.node_f = {n: NodeFilter() for n in self.nodes}
+        self.node_imu = {n: ImuNoise(rng) for n in self.nodes}
+        self.loc = {n: LocalizationNoise(rng) for n in self.nodes}
+        self.strut_f = {s: StrutFilter() for s in self.struts}
+        self.strut_imu = {s: ImuNoise(rng) for s in self.struts}
+        self.ref = {s: topo.reference_node(s) for s in self.struts}
+        self.ref_side = {
+            s: Side.LOWER if topo.attachment(s, Side.LOWER) is not None else Side.UPPER
+            for s in self.struts
+        }
+        self.two = [s for s in self.struts if all(topo.attachment(s, d) for d in Side)]
+        self.yaw_f = {s: YawFilter() for s in self.two}
+        self.angles = {s: world.wheel_angles(s, self.ref_side[s]) for s in self.struts}
+        self.q_h_n: dict[int, F64] = {}
+        self.q_h_s: dict[int, F64] = {}
+        self.psi: dict[int, float] = {}
+        self.yaw_var: dict[int, float] = dict.fromkeys(self.two, math.inf)
+        self.k = 0
+
+    def step(self, dt: float) -> None:
+        """Feed one period of sensor samples (call after ``world.step(dt)``)."""
+        from freesn_agent.filters.strut import z_meas_h
+        from freesn_agent.filters.yaw import yaw_rate_input
+
+        w = self.world
+        self.k += 1
+        loc_now = self.k % self.loc_every == 0
+        gyro_n = {}
+        for n in self.nodes:
+            g, a = self.node_imu[n].read(w.omega_n(n), w.specific_force_n(n))
+            gyro_n[n] = g
+            self.q_h_n[n] = np.asarray(self.node_f[n].update(g, a, dt).q_h_n)
+        for s in self.struts:
+            ref, side = self.ref[s], self.ref_side[s]
+            g, a = self.strut_imu[s].read(w.omega_s(s), w.specific_force_s(s))
+            ang = w.wheel_angles(s, side)
+            wheels = (ang - self.angles[s]) / dt
+            self.angles[s] = ang
+            z_ref = None
+            if loc_now:
+                p = self.loc[ref].measure(w.p_n(s, side, ref))
+                z_ref = z_meas_h(p, side, self.q_h_n[ref])
+            est = self.strut_f[s].update(
+                g, a, wheels, self.q_h_n[ref], gyro_n[ref], z_ref, dt, side
+            )
+            if est.status.name != "UNINITIALISED" and est.status.name != "REJECTED":
+                self.q_h_s[s] = np.asarray(est.q_h_s)
+            if s not in self.yaw_f or s not in self.q_h_s:
+                continue
+            up = self.topo.attachment(s, Side.UPPER)
+            assert up is not None
+            psi = self.psi.get(s, 0.0)
+            q_hc_s = quat.mul(quat.yaw_quat(-psi), self.q_h_s[s])
+            r_s_nc = quat.mul(quat.conj(q_hc_s), self.q_h_n[up])
+            omega_up = np.asarray(g) - quat.rotate(r_s_nc, gyro_n[up])
+            u = yaw_rate_input(self.q_h_s[s], est.omega_go_s, omega_up)
+            z_hc = None
+            if loc_now:
+                pc = self.loc[up].measure(w.p_n(s, Side.UPPER, up))
+                z_hc = z_meas_h(pc, Side.UPPER, self.q_h_n[up])
+            ye = self.yaw_f[s].update(u, dt, z_ref, z_hc)
+            if math.isfinite(ye.variance):
+                self.psi[s] = ye.yaw_diff
+                self.yaw_var[s] = ye.variance
+
+    def ready(self) -> bool:
+        return len(self.q_h_s) == len(self.struts) and all(
+            math.isfinite(v) for v in self.yaw_var.values()
+        )
+
+    def estimates(self) -> ModuleEstimates:
+        w = self.world
+        return ModuleEstimates(
+            q_h_n=dict(self.q_h_n),
+            q_h_s={s: (self.ref[s], self.q_h_s[s]) for s in self.struts},
+            yaw_diff=dict(self.psi),
+            strut_reach={s: (w.reach(s, Side.LOWER), w.reach(s, Side.UPPER)) for s in self.struts},
+        )
+
+
+def align_to_world(ce: ConfigurationEstimate, q_h_n_true: F64, q_h_n_est: F64) -> tuple[F64, F64]:
+    """Rotate ``ce``'s node-3 pose from the root filter's H frame into the world's H_r.
+
+    The two frames share the vertical; their yaw offset is the yaw of
+    ``q_h_n_true ⊗ q_h_n_est*`` (the root's true and estimated orientation in their H frames).
+    """
+    d = quat.mul(q_h_n_true, quat.conj(q_h_n_est))
+    x = quat.rotate(d, [1.0, 0.0, 0.0])
+    q_off = quat.yaw_quat(math.atan2(x[1], x[0]))
+    return quat.rotate(q_off, ce.node_position[TOP]), quat.mul(q_off, ce.node_orientation[TOP])
 
 
 def _rms_rows(pos_sq: list[float], ang_sq: list[float]) -> dict[str, float]:
@@ -143,8 +261,21 @@ def _rms_rows(pos_sq: list[float], ang_sq: list[float]) -> dict[str, float]:
     }
 
 
-def evaluate(cfg: EvalConfig | None = None, scenario_name: str = "triangle") -> dict[str, Any]:
-    """Table IV rows for the triangle; see the module docstring."""
+def _filter_bank(world: Any, topo: Topology, rng: np.random.Generator) -> FilterBank | None:
+    """The filter bank, or None when :mod:`freesn_agent.filters` is missing or incompatible."""
+    try:
+        return FilterBank(world, topo, rng)
+    except (ImportError, TypeError, AttributeError):
+        return None
+
+
+def evaluate(
+    cfg: EvalConfig | None = None, scenario_name: str = "triangle", source: str = "auto"
+) -> dict[str, Any]:
+    """Table IV rows for the triangle; ``source`` is ``"auto"`` (filters when usable),
+    ``"filters"`` or ``"truth+noise"``.  See the module docstring."""
+    if source not in ("auto", "filters", "truth+noise"):
+        raise ConfigError(f"source must be auto, filters or truth+noise, got {source!r}")
     from freesn_sim.scenario import load_scenario
 
     cfg = cfg or EvalConfig()
@@ -160,32 +291,58 @@ def evaluate(cfg: EvalConfig | None = None, scenario_name: str = "triangle") -> 
         "right_path": build_plan(topo, roots=[ROOT], weights=RIGHT_WEIGHTS),
     }
     rng = np.random.default_rng(cfg.seed)
+    bank = _filter_bank(world, topo, rng) if source in ("auto", "filters") else None
+    if source == "filters" and bank is None:
+        raise ConfigError("--source filters: freesn_agent.filters is not usable here")
+    used = "filters" if bank is not None else "truth+noise"
     opt = Optimiser(cfg.params)
     sq: dict[str, tuple[list[float], list[float]]] = {
         k: ([], []) for k in ("left_path", "right_path", "optimised")
     }
     residual_max = [0.0]
+    every = max(1, round(cfg.sample_s / cfg.dt))
+    settle = round(cfg.settle_s / cfg.dt) if bank is not None else 0
+    n_samples = [0]
 
-    def score(name: str, ce: ConfigurationEstimate, p_true: F64, q_true: F64) -> None:
-        sq[name][0].append(float(np.sum((ce.node_position[TOP] - p_true) ** 2)))
-        sq[name][1].append(float(quat.geodesic_angle(ce.node_orientation[TOP], q_true)) ** 2)
-
-    def on_sample(w: Any) -> None:
-        est = noisy_estimates(world_estimates(w, topo), rng, cfg.noise)
+    def score(name: str, ce: ConfigurationEstimate, w: Any, est: ModuleEstimates) -> None:
         p_true, q_true = world_truth(w, ROOT, TOP)
+        if bank is None:
+            p, q = ce.node_position[TOP], ce.node_orientation[TOP]
+        else:  # the filters' H frames have their own yaw: express in the world's H_r
+            p, q = align_to_world(ce, w.q_h_n(ROOT), np.asarray(est.q_h_n[ROOT]))
+        sq[name][0].append(float(np.sum((p - p_true) ** 2)))
+        sq[name][1].append(float(quat.geodesic_angle(q, q_true)) ** 2)
+
+    def on_step(w: Any, k: int) -> None:
+        if bank is not None:
+            bank.step(cfg.dt)
+        if k % every or k <= settle:
+            return
+        if bank is None:
+            est = noisy_estimates(world_estimates(w, topo), rng, cfg.noise)
+        elif bank.ready():
+            est = bank.estimates()
+        else:
+            return
         for name, plan in plans.items():
-            score(name, fuse(plan, est), p_true, q_true)
+            score(name, fuse(plan, est), w, est)
         res = opt.optimise(plans["left_path"], est)
-        score("optimised", res.estimate, p_true, q_true)
+        score("optimised", res.estimate, w, est)
+        n_samples[0] += 1
         residual_max[0] = max(residual_max[0], max(c.position_error_initial for c in res.cycles))
 
-    n = _drive(world, scenario, cfg, on_sample)
+    _drive(world, scenario, cfg, on_step)
+    n = n_samples[0]
+    if n == 0:
+        raise ConfigError("no samples: the run is shorter than the filters' settling time")
     rows = {k: _rms_rows(*v) for k, v in sq.items()}
     best = min(rows["left_path"]["position_rms_mm"], rows["right_path"]["position_rms_mm"])
     return {
         **rows,
-        "estimates_source": "truth+noise",
-        "noise_model_deg": {
+        "estimates_source": used,
+        "noise_model_deg": None
+        if bank is not None
+        else {
             "node": cfg.noise.node_deg,
             "strut_z": cfg.noise.strut_z_deg,
             "strut": cfg.noise.strut_deg,
@@ -212,6 +369,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--dwell", type=float, default=None, help="s per waypoint (default: the scenario's)"
     )
     p.add_argument(
+        "--source",
+        choices=("auto", "filters", "truth+noise"),
+        default="auto",
+        help="module estimates: the filters on simulated sensors, or truth plus noise "
+        "(default auto: filters when usable)",
+    )
+    p.add_argument(
         "--max-time", type=float, default=120.0, help="simulated seconds at most (default 120)"
     )
 
@@ -220,7 +384,7 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_time > 0:
         raise ConfigError(f"--max-time must be positive, got {args.max_time}")
     cfg = EvalConfig(seed=args.seed, dwell_s=args.dwell, max_time_s=args.max_time)
-    res = evaluate(cfg, args.scenario)
+    res = evaluate(cfg, args.scenario, args.source)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

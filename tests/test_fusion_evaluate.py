@@ -34,10 +34,11 @@ def test_world_estimates_are_exact_for_alg1() -> None:
             assert quat.geodesic_angle(ce.node_orientation[n], q) <= 1e-9
 
 
-def test_table_iv_shape_short_run() -> None:
-    res = evaluate(EvalConfig(seed=1, max_time_s=12.0, sample_s=0.2))
-    assert res["estimates_source"] in ("filters", "truth+noise")
-    assert res["samples"] == 60
+@pytest.mark.parametrize(("source", "samples"), [("truth+noise", 60), ("filters", 45)])
+def test_table_iv_shape_short_run(source: str, samples: int) -> None:
+    res = evaluate(EvalConfig(seed=1, max_time_s=12.0, sample_s=0.2), source=source)
+    assert res["estimates_source"] == source
+    assert res["samples"] == samples
     for row in ("left_path", "right_path", "optimised"):
         assert set(res[row]) == {"position_rms_mm", "orientation_rms_deg"}
         assert 0.0 < res[row]["position_rms_mm"] < 50.0
@@ -49,7 +50,8 @@ def test_table_iv_shape_short_run() -> None:
 
 def test_noise_free_evaluation_is_exact() -> None:
     res = evaluate(
-        EvalConfig(seed=2, max_time_s=3.0, sample_s=0.5, noise=NoiseModel(0.0, 0.0, 0.0, 0.0))
+        EvalConfig(seed=2, max_time_s=3.0, sample_s=0.5, noise=NoiseModel(0.0, 0.0, 0.0, 0.0)),
+        source="truth+noise",
     )
     for row in ("left_path", "right_path", "optimised"):
         assert res[row]["position_rms_mm"] <= 1e-6
@@ -57,7 +59,10 @@ def test_noise_free_evaluation_is_exact() -> None:
 
 
 def test_cli_json(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["eval", "fusion", "--json", "--max-time", "2"]) == 0
+    assert main(["eval", "fusion", "--json", "--max-time", "4"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert {"left_path", "right_path", "optimised", "estimates_source"} <= set(out)
+    assert out["estimates_source"] == "filters"  # auto picks the filters when they are usable
     assert main(["eval", "fusion", "--max-time", "-1"]) == 2
+    assert main(["eval", "fusion", "--source", "truth+noise", "--max-time", "1"]) == 0
+    assert "Table IV" in capsys.readouterr().out
