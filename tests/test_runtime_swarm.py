@@ -37,7 +37,7 @@ def _swarm(**kw: Any) -> Swarm:
 
 def test_kill_restart_agent_and_coordinator_with_hal_errors() -> None:
     async def main() -> dict[str, Any]:
-        sw = _swarm(loss=0.1, seed=3, hal_fail_rate=0.02)
+        sw = _swarm(loss=0.1, seed=1, hal_fail_rate=0.02)  # seed 1: field tables shared
         await sw.setup()
         out: dict[str, Any] = {}
         try:
