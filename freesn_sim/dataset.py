@@ -43,7 +43,7 @@ from freesn_agent.quat import random as random_quat
 from freesn_agent.quat import to_matrix
 from freesn_agent.spec import SPEC, ModuleSpec
 
-from .field import EARTH_FIELD_W, ArrayPose, free_field
+from .field import EARTH_FIELD_W, ArrayPose, NodeFieldModel, free_field
 from .sensors import DEFAULT_PARAMS, Mlx90393Array, SensorParams
 from .shell import ShellModel
 from .variation import StrutVariation
@@ -179,7 +179,8 @@ class ResponseTable:
 
     def lookup(self, v: F64, gap: F64) -> F64:
         """Field ``(N, 3)`` (T, array frame) at unit directions ``v (N, 3)`` (array frame) and
-        gaps ``gap (N,)`` (m).  Bilinear in (θ, φ), cubic Hermite in the gap."""
+        gaps ``gap (N,)`` (m).  Bilinear in (θ, φ), cubic Hermite in the gap; gaps beyond the
+        table's range are clamped to it (callers check, see :class:`TableFieldModel`)."""
         tg = self.tgrid
         theta = np.arccos(np.clip(v[:, 2], -1.0, 1.0))
         phi = np.arctan2(v[:, 1], v[:, 0])
@@ -508,7 +509,8 @@ class TableFieldModel:
     Superposes the single-array :class:`ResponseTable` of each array (built on first use per
     strut connector, cached as above) plus T_1 × the earth's field.  It leaves out the interaction
     of arrays through the shell's saturation (≤ 0.1 % of the field for arrays ≥ 56° apart,
-    PHYSICS.md) and costs ≈ 0.1 ms per array instead of ≈ 1 s.
+    PHYSICS.md) and costs ≈ 0.1 ms per array instead of ≈ 1 s.  Arrays farther from the shell
+    than the table's largest gap (free connectors nearby) go through the direct model instead.
     """
 
     def __init__(
@@ -528,14 +530,23 @@ class TableFieldModel:
         self.earth_field_w = np.asarray(earth_field_w, dtype=np.float64).reshape(3)
         self.tgrid = tgrid or TableGrid()
         self._t1 = float(self.shell.T[1]) if self.shell is not None else 1.0
+        self._gap_max = float(self.tgrid.gap[-1])
+        shell_arg: bool | ShellModel = False if self.shell is None else self.shell
+        self._direct = NodeFieldModel(spec, shell=shell_arg, earth_field_w=(0.0, 0.0, 0.0))
 
     def field_at_sensors(self, arrays: Sequence[ArrayPose], R_w_n: F64 | None = None) -> F64:
         """Field ``(42, 3)`` (T, NODE frame) at the sensors, incl. the earth's field."""
         be = self.earth_field_w if R_w_n is None else np.asarray(R_w_n).T @ self.earth_field_w
         out = np.broadcast_to(self._t1 * be, (42, 3)).copy()
         sites = grid().sites
+        far = []
         for pose in arrays:
+            if pose.gap() > self._gap_max:  # beyond the table (a free connector nearby)
+                far.append(pose)
+                continue
             table = response_table(pose.variation, pose.side, self.shell, self.spec, self.tgrid)
             R = pose.R_n_v()
             out += table.lookup(sites @ R, np.full(42, pose.gap())) @ R.T
+        if far:
+            out += self._direct.field_at_sensors(far)
         return out

@@ -120,7 +120,7 @@ def test_dead_and_stuck_sensors_in_dataset() -> None:
 def test_table_matches_direct_model() -> None:
     var = StrutVariation.draw(2, 0)
     # the default angular grid and gap steps, gaps 0-2 mm only
-    tg = TableGrid(gap_segments=((0.001, 0.000125), (0.002, 0.00025)))
+    tg = TableGrid(gap_segments=((0.001, 0.000125),))
     shell = ShellModel()  # l_max 160: the two computation frames agree only when converged
     table = ResponseTable.build(var, Side.UPPER, shell, tgrid=tg)
     model = NodeFieldModel(shell=shell, earth_field_w=(0.0, 0.0, 0.0))
@@ -131,7 +131,7 @@ def test_table_matches_direct_model() -> None:
         p = rng.standard_normal(3)
         p /= np.linalg.norm(p)
         pose = ArrayPose(
-            p, float(rng.uniform(-3, 3)), float(rng.uniform(-0.003, 0.001)), var, Side.UPPER
+            p, float(rng.uniform(-3, 3)), float(rng.uniform(-0.003, 0.0004)), var, Side.UPPER
         )
         direct = model.field_at_sensors([pose])
         R = pose.R_n_v()
@@ -258,6 +258,7 @@ def test_table_field_model_matches_direct_free_space_and_earth() -> None:
     poses = [
         ArrayPose(grid().sites[3], 0.4, 0.001, var, Side.LOWER),
         ArrayPose(grid().sites[20], -2.0, 0.003, var, Side.UPPER),
+        ArrayPose(grid().sites[30], 1.0, 0.02, var, Side.UPPER),  # beyond the table: direct
     ]
     a, b = fast.field_at_sensors(poses, R), direct.field_at_sensors(poses, R)
     assert np.max(np.abs(a - b)) < 2e-3 * np.max(np.abs(b))

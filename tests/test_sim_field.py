@@ -174,3 +174,50 @@ def test_interior_field_is_curl_and_divergence_free(rng: np.random.Generator) ->
             curl = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
             assert abs(div) < 1e-5 * scale
             assert np.max(np.abs(curl)) < 1e-5 * scale
+
+
+def test_variation_deterministic_and_within_tolerance() -> None:
+    from freesn_sim.variation import HEIGHT_OFFSET_TOL, PLACEMENT_TOL, REMANENCE_TOL
+
+    a, b, c = StrutVariation.draw(3, 7), StrutVariation.draw(3, 7), StrutVariation.draw(4, 7)
+    assert np.array_equal(a.remanence_scale, b.remanence_scale)
+    assert np.array_equal(a.offset, b.offset) and np.array_equal(a.height_offset, b.height_offset)
+    assert not np.array_equal(a.remanence_scale, c.remanence_scale)
+    assert not np.array_equal(a.offset, StrutVariation.draw(3, 8).offset)
+    assert np.all(np.abs(a.remanence_scale - 1.0) <= REMANENCE_TOL)
+    assert np.all(np.abs(a.offset) <= PLACEMENT_TOL)
+    assert np.all(np.abs(a.height_offset) <= HEIGHT_OFFSET_TOL)
+    assert a.remanence_scale.shape == (2, 8) and a.offset.shape == (2, 8, 3)
+    assert StrutVariation.nominal().is_nominal and not a.is_nominal
+    # the two connectors of one strut differ, and so do their fields
+    p = grid().sites[0]
+    lo = free_field([ArrayPose(p, 0.0, 0.0, a, Side.LOWER)], sensor_points())
+    up = free_field([ArrayPose(p, 0.0, 0.0, a, Side.UPPER)], sensor_points())
+    nom = free_field([ArrayPose(p, 0.0, 0.0)], sensor_points())
+    assert 1e-5 < np.max(np.abs(lo - up)) < 0.05 * np.max(np.abs(nom))
+    with pytest.raises(ValueError):
+        StrutVariation.draw(-1, 0)
+
+
+def test_arrays_interact_through_saturation() -> None:
+    shell = ShellModel(ShellParams(l_max=64))
+    model = NodeFieldModel(shell=shell, earth_field_w=(0.0, 0.0, 0.0))
+    a = np.radians(56.0)
+    poses = [
+        ArrayPose(np.array([0.0, 0.0, 1.0]), 0.2, 0.0),
+        ArrayPose(np.array([np.sin(a), 0.0, np.cos(a)]), 1.0, 0.0),
+    ]
+    both = model.field_at_sensors(poses)
+    summed = model.field_at_sensors(poses[:1]) + model.field_at_sensors(poses[1:])
+    diff = np.max(np.abs(both - summed))
+    assert 1e-6 < diff < 0.01 * np.max(np.abs(both))
+    # without saturation the shell is linear: superposition holds exactly
+    lin = NodeFieldModel(
+        shell=ShellModel(ShellParams(l_max=64, saturation=False)), earth_field_w=(0.0, 0.0, 0.0)
+    )
+    d_lin = (
+        lin.field_at_sensors(poses)
+        - lin.field_at_sensors(poses[:1])
+        - lin.field_at_sensors(poses[1:])
+    )
+    assert np.max(np.abs(d_lin)) < 1e-12
