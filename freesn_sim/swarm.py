@@ -273,6 +273,69 @@ class SwarmOptions:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+class MultiWorld:
+    """Several independent :class:`~freesn_sim.world.World` instances (disjoint groups that never
+    touch) behind the subset of the World API the swarm uses, dispatched by module id.  The
+    world's closure solver is global (its cost grows steeply with the module count: 0.8 ms per
+    step for 11 modules, 240 ms for 99 here), so disjoint copies are stepped separately."""
+
+    _BY_NODE = (
+        "arrays",
+        "connectors_on",
+        "node_position",
+        "omega_n",
+        "q_w_h",
+        "q_w_n",
+        "r_w_n",
+        "specific_force_n",
+    )
+    _BY_STRUT = (
+        "connection",
+        "magnet_height",
+        "omega_s",
+        "q_w_s",
+        "set_magnet_height",
+        "set_wheel_speeds",
+        "specific_force_s",
+        "strut_position",
+        "wheel_angles",
+        "p_n",
+        "heading",
+    )
+
+    def __init__(self, worlds: list[Any]) -> None:
+        self.worlds = worlds
+        self._node = {n: w for w in worlds for n in w.node_ids}
+        self._strut = {s: w for w in worlds for s in w.strut_ids}
+        for name in self._BY_NODE:
+            setattr(self, name, self._dispatch(self._node, name))
+        for name in self._BY_STRUT:
+            setattr(self, name, self._dispatch(self._strut, name))
+
+    @staticmethod
+    def _dispatch(table: dict[int, Any], name: str) -> Any:
+        def call(ident: int, *a: Any, **kw: Any) -> Any:
+            return getattr(table[ident], name)(ident, *a, **kw)
+
+        return call
+
+    @property
+    def node_ids(self) -> list[int]:
+        return sorted(self._node)
+
+    @property
+    def strut_ids(self) -> list[int]:
+        return sorted(self._strut)
+
+    @property
+    def time(self) -> float:
+        return float(self.worlds[0].time)
+
+    def step(self, dt: float) -> None:
+        for w in self.worlds:
+            w.step(dt)
+
+
 def scenario_copies(name: str, copies: int, spacing: float = 0.6) -> Any:
     """``copies`` disjoint copies of a shipped scenario side by side (x += ``spacing`` m each):
     node and strut ids offset by 10 per copy (strut ids stay < 256 for the magnetic frame up to
@@ -304,6 +367,19 @@ def scenario_copies(name: str, copies: int, spacing: float = 0.6) -> Any:
     return parse_scenario(out, f"{name}x{copies}")
 
 
+def _offset_scenario(full: Any, copy: int) -> Any:
+    """Copy ``copy`` of a :func:`scenario_copies` scenario, alone (ids offset by 10·copy)."""
+    import dataclasses
+
+    lo, hi = 10 * copy, 10 * copy + 10
+    return dataclasses.replace(
+        full,
+        nodes=tuple(n for n in full.nodes if lo <= n.id < hi),
+        struts=tuple(s for s in full.struts if lo <= s.id < hi),
+        connections=tuple(c for c in full.connections if lo <= c.strut < hi),
+    )
+
+
 def default_cache_dir() -> str:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "freesn", "swarm")
@@ -327,7 +403,14 @@ class Swarm:
             if opts.copies <= 1
             else scenario_copies(opts.scenario, opts.copies)
         )
-        self.world = self.scenario.build_world(seed=opts.seed)
+        if opts.copies <= 1:
+            self.world: Any = self.scenario.build_world(seed=opts.seed)
+        else:  # disjoint copies: one World each (same variation draws as one big world)
+            worlds = []
+            for c in range(opts.copies):
+                part = _offset_scenario(self.scenario, c)
+                worlds.append(part.build_world(seed=opts.seed))
+            self.world = MultiWorld(worlds)
         # the modules were assembled with their connected magnets at the identification rest
         # height (a fraction of a millimetre off the shell, where the field responds to the lifter)
         for s in self.world.strut_ids:
