@@ -8,9 +8,9 @@ import numpy as np
 
 from freesn_agent import quat
 from freesn_agent.control import ArcController, ArcGains, Phase, WheelPid, vehicle_axes
-from freesn_agent.filters.evaluate import helix_waypoints
 from freesn_agent.filters.plant import KinematicPlant
 from freesn_agent.ids import Side
+from freesn_sim.scenario import helix_waypoints
 
 CPR = 28000.0
 
@@ -42,7 +42,7 @@ def _run_to(
 
 
 def test_controller_reaches_each_helix_waypoint() -> None:
-    wps = helix_waypoints(16)
+    wps = helix_waypoints(20.0, 80.0, 3.0, 25)  # Fig. 14 helix, coarser than the scenario's
     plant = KinematicPlant(quat.from_axis_angle([1.0, 0.0, 0.0], 0.05), [(wps[0], 2.0)])
     ctrl = ArcController()
     for w in wps[1:]:

@@ -43,9 +43,9 @@ class ArcGains:
 
     k_f: float = 1.0  # K_f (1/s): forward speed per rad of arc
     k_s: float = 2.0  # K_s (1/s): steering speed per rad of azimuth
-    phi_th: float = math.radians(15.0)  # Φ_th: drive only when facing the arc this well
-    theta_th: float = math.radians(0.3)  # Θ_th: stop steering this close to the target
-    reach_tol: float = math.radians(0.4)  # position reached (θ below it)
+    phi_th: float = math.radians(20.0)  # Φ_th: drive only when facing the arc this well
+    theta_th: float = math.radians(0.5)  # Θ_th: stop steering this close to the target
+    reach_tol: float = math.radians(0.5)  # position reached (θ below it)
     k_h: float = 2.0  # heading gain (1/s) in the ALIGN phase
     heading_tol: float = math.radians(1.0)
     max_forward: float = 0.15  # rad/s cap on ω_f (keeps the arc gentle)

@@ -1,25 +1,26 @@
 """``freesn eval filters``: Table II (single strut, helix of Fig. 14) and Table III (five struts).
 
-A closed loop per strut, as on the robot (Fig. 8, Fig. 10): the node filter feeds ``q_h_n``; the
-localisation result becomes ``z_meas_h`` (Sec. IV-A); the strut filter fuses it with the strut IMU
-and the wheel odometry; the shortest-arc controller drives the vehicle through the waypoints on
-the *estimate*; wheel PIDs close the speed loop on encoder counts.  Errors are measured against
-the plant's ground truth:
+Runs on the simulated world (``freesn_sim``: A2's ``World`` and scenarios, A1's sensor models) a
+closed loop per strut as on the robot (Fig. 8, Fig. 10): the node filter feeds ``q_h_n``; the
+localisation result becomes ``z_meas_h`` (Sec. IV-A); the strut filter fuses it with the strut
+IMU (``Mpu6050``) and the wheel odometry (``WheelEncoder`` counts); the shortest-arc controller
+drives the vehicle through the scenario's waypoints on the *estimate*; a wheel PID per wheel
+closes the speed loop on the encoder counts through a first-order N20 motor model (the world
+takes wheel speeds).  Errors against the world's ground truth:
 
 * ``z_meas_central_deg`` / ``z_est_central_deg``: central angle of ``H z̄_S`` / ``H ẑ_S`` to the
   true strut axis in the true H, at every localisation sample;
 * ``geodesic_deg``: Huynh's geodesic between estimated and true ``q_h_s`` (ref. [60]);
 * ``euler_*_deg``: absolute differences of the ZYX Euler angles (α yaw, β pitch, γ roll);
 * ``controller``: true central angle between the strut and each waypoint when the controller
-  declares it reached.
+  declares it reached (and the same angle measured on the estimate).
 
-The first ``settle_s`` seconds (filter start-up from the first measurement) are not scored.
+The first ``settle_s`` seconds are not scored; the modules stand still during them and the
+agents take the gyro bias as the mean gyro reading (the usual power-on calibration).
 
-Measurement source: the shipped localizer (``models/localizer.onnx`` via
-``freesn_agent.localizer``) on the simulated field and sensors when both exist, else the
-``truth+noise`` model of :mod:`freesn_agent.filters.plant`; the JSON says which.  The plant is
-the simulated world's kinematics when available, else
-:class:`~freesn_agent.filters.plant.KinematicPlant`.
+Measurement source: the shipped localizer (``models/localizer.onnx``) on the simulated field and
+MLX90393 readings when the model exists, else ``truth+noise``
+(:class:`~freesn_agent.filters.plant.LocalizationNoise`); the JSON says which.
 """
 
 from __future__ import annotations
@@ -36,12 +37,12 @@ from numpy.typing import NDArray
 
 from .. import quat
 from ..control.arc import ArcController, ArcGains
-from ..control.pid import EncoderSpeed, WheelPid
+from ..control.pid import WheelPid
 from ..errors import ConfigError
 from ..ids import Side
 from ..spec import SPEC, ModuleSpec
 from .node import NodeFilter
-from .plant import ImuNoise, KinematicPlant, LocalizationNoise
+from .plant import LocalizationNoise
 from .strut import StrutFilter, z_meas_h
 
 F64 = NDArray[np.float64]
@@ -55,13 +56,12 @@ class LoopConfig:
 
     dt: float = 0.01  # s, IMU / filter / control period (100 Hz)
     loc_every: int = 5  # localisation every 5th step (20 Hz)
-    settle_s: float = 2.0  # s not scored at the start
+    settle_s: float = 2.0  # s still at the start (gyro-bias calibration), not scored
     waypoint_timeout_s: float = 90.0
-    hold_s: float = 0.5  # s the vehicle pauses at a reached waypoint
-    counts_per_rev: float = 28000.0  # N20: 7 PPR × 4 (quadrature) × 1:1000 gearbox (assumed)
-    strut_gain: float = 0.02
+    motor_tau: float = 0.05  # s, first-order N20 motor model between PID duty and wheel speed
+    strut_gain: float = 0.005
     node_gain: float = 0.02
-    omega_th: float = 0.05
+    omega_th: float = 0.02
     gains: ArcGains = field(default_factory=ArcGains)
 
 
@@ -73,41 +73,16 @@ def deg_stats(x: Sequence[float] | F64) -> dict[str, float]:
     return {"mean": float(np.mean(a)), "rms": float(np.sqrt(np.mean(a * a)))}
 
 
-def helix_waypoints(
-    n: int = 24, colat0: float = 20.0, colat1: float = 70.0, turns: float = 2.0
-) -> F64:
-    """Spherical helix (Fig. 14) as ``n`` unit vectors (N/H frame): colatitude ``colat0``→``colat1``
-    degrees while the azimuth makes ``turns`` turns."""
-    t = np.linspace(0.0, 1.0, n)
-    th = np.radians(colat0 + (colat1 - colat0) * t)
-    ph = 2.0 * math.pi * turns * t
-    out: F64 = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], axis=1)
-    return out
-
-
-def circle_waypoints(centre: F64, radius_deg: float, n: int) -> F64:
-    """``n`` unit vectors on a small circle of ``radius_deg`` around unit ``centre``."""
-    c = np.asarray(centre, dtype=float)
-    a = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(c, a)
-    r = math.radians(radius_deg)
-    ph = np.linspace(0.0, 2.0 * math.pi, n, endpoint=False)
-    out: F64 = math.cos(r) * c[None, :] + math.sin(r) * (
-        np.cos(ph)[:, None] * a[None, :] + np.sin(ph)[:, None] * b[None, :]
-    )
-    return out
-
-
 @dataclass
 class StrutRecord:
-    """Per-strut error samples (rad) and the controller's per-waypoint true errors (rad)."""
+    """Per-strut error samples (rad) and the controller's per-waypoint errors (rad)."""
 
     z_meas: list[float] = field(default_factory=list)
     z_est: list[float] = field(default_factory=list)
     geodesic: list[float] = field(default_factory=list)
     euler: list[F64] = field(default_factory=list)
     reached: list[float] = field(default_factory=list)
+    reached_est: list[float] = field(default_factory=list)
     timeouts: int = 0
     p_first: F64 | None = None
     variation: list[float] = field(default_factory=list)
@@ -131,103 +106,187 @@ class StrutRecord:
                 "max_true_error_at_reach_deg": (
                     float(np.degrees(max(self.reached))) if self.reached else math.nan
                 ),
+                "max_estimated_error_at_reach_deg": (
+                    float(np.degrees(max(self.reached_est))) if self.reached_est else math.nan
+                ),
             },
             "degraded_6axis_fraction": self.degraded_steps / max(self.steps, 1),
             "gyro_fraction": self.gyro_steps / max(self.steps, 1),
         }
 
 
-Measure = Callable[[KinematicPlant, Sequence[int]], list[F64]]
+#: a localisation source: (world, node_id, [(strut_id, side)]) -> p_n per connector (or None)
+Measure = Callable[[Any, int, Sequence[tuple[int, Side]]], list[F64 | None]]
 
 
-def truth_noise_measure(rng: np.random.Generator) -> tuple[Measure, dict[str, Any]]:
-    """Localisation by ``truth+noise`` (:class:`LocalizationNoise`), one noise field per strut."""
+def truth_noise_measure(rng: np.random.Generator) -> Measure:
+    """Localisation by ``truth+noise`` (:class:`LocalizationNoise`): one bias field per strut."""
     models: dict[int, LocalizationNoise] = {}
 
-    def measure(plant: KinematicPlant, ids: Sequence[int]) -> list[F64]:
-        out = []
-        for j in ids:
-            if j not in models:
-                models[j] = LocalizationNoise(rng)
-            out.append(models[j].measure(plant.p_n(j)))
+    def measure(world: Any, node_id: int, conns: Sequence[tuple[int, Side]]) -> list[F64 | None]:
+        out: list[F64 | None] = []
+        for sid, side in conns:
+            if sid not in models:
+                models[sid] = LocalizationNoise(rng)
+            out.append(models[sid].measure(world.p_n(sid, side, node_id)))
         return out
 
-    info = {
+    return measure
+
+
+def localizer_measure(
+    rng: np.random.Generator, localizer: Any, max_assoc_deg: float = 20.0
+) -> Measure:
+    """Localisation by the shipped model: the world's arrays on the node → ``NodeFieldModel``
+    (magpylib + saturating shell + earth field) → ``Mlx90393Array`` readings → ``Localizer``.
+
+    Each connector takes the detection nearest to its true direction within ``max_assoc_deg``
+    (the evaluation's data association; on the robot the tracker's identities do this), else
+    ``None`` (a missed frame: the filter just predicts).
+    """
+    from freesn_sim.field import NodeFieldModel
+    from freesn_sim.sensors import Mlx90393Array
+
+    fields: dict[int, Any] = {}
+    mlx: dict[int, Any] = {}
+    cos_max = math.cos(math.radians(max_assoc_deg))
+
+    def measure(world: Any, node_id: int, conns: Sequence[tuple[int, Side]]) -> list[F64 | None]:
+        if node_id not in fields:
+            fields[node_id] = NodeFieldModel()
+            mlx[node_id] = Mlx90393Array(rng)
+        b = fields[node_id].field_at_sensors(world.arrays(node_id), world.r_w_n(node_id))
+        readings, dead = mlx[node_id].read(b)
+        det = localizer.locate(readings, dead)
+        out: list[F64 | None] = []
+        for sid, side in conns:
+            p_true = world.p_n(sid, side, node_id)
+            if len(det) == 0:
+                out.append(None)
+                continue
+            c = det.p_n @ p_true
+            k = int(np.argmax(c))
+            out.append(np.asarray(det.p_n[k], dtype=float) if c[k] >= cos_max else None)
+        return out
+
+    return measure
+
+
+def _measurement_source(
+    rng: np.random.Generator,
+) -> tuple[Callable[[], Measure], str, dict[str, Any]]:
+    """A factory of measurement callbacks (one per scenario): the shipped localizer when
+    ``models/localizer.onnx`` exists, else ``truth+noise``; plus the source name and details."""
+    from ..localizer.model import Localizer, default_model_path
+
+    path = default_model_path()
+    if path.is_file():
+        loc = Localizer.load(path)
+        return (lambda: localizer_measure(rng, loc)), "localizer", {"model": str(path)}
+    return (lambda: truth_noise_measure(rng)), "truth+noise", truth_noise_info()
+
+
+def truth_noise_info() -> dict[str, Any]:
+    return {
         "model": "smooth position-dependent bias field + white tangent noise "
         "(freesn_agent.filters.plant.LocalizationNoise)",
         "bias_rms_deg": math.degrees(LocalizationNoise.BIAS_RMS),
         "white_sigma_per_axis_deg": math.degrees(LocalizationNoise.WHITE_SIGMA),
     }
-    return measure, info
 
 
-def run_loop(
-    plant: KinematicPlant,
-    waypoints: Sequence[F64 | None],
+class _Motor:
+    """First-order motor: speed → duty·ω_max with time constant τ (N20 gear motor, assumed)."""
+
+    def __init__(self, spec: ModuleSpec, tau: float) -> None:
+        self.w = 0.0
+        self.wmax = spec.wheel_speed_max
+        self.tau = tau
+
+    def step(self, duty: float, dt: float) -> float:
+        self.w += (duty * self.wmax - self.w) * (1.0 - math.exp(-dt / self.tau))
+        return self.w
+
+
+def run_world(
+    world: Any,
+    node_id: int,
+    struts: Sequence[int],
+    waypoints: dict[int, F64],
+    dwell: dict[int, float],
     measure: Measure,
     rng: np.random.Generator,
     cfg: LoopConfig | None = None,
     spec: ModuleSpec = SPEC,
-    max_time_s: float | None = None,
-) -> list[StrutRecord]:
-    """Run the closed loop until every strut with waypoints has visited all of them.
+    max_time_s: float = 1e9,
+    sensor_params: Any = None,
+) -> dict[int, StrutRecord]:
+    """Closed loop on ``world`` for the lower vehicles of ``struts`` on fixed node ``node_id``.
 
-    ``waypoints[j]``: ``(k, 3)`` unit vectors (H frame of the fixed node) for strut ``j``, or
-    ``None`` for a strut that stays still.
+    ``waypoints[strut]``: ``(k, 3)`` targets in the node's H frame (struts without entry stay
+    still); ``dwell[strut]``: seconds to pause at each reached waypoint.
     """
+    from freesn_sim.sensors import DEFAULT_PARAMS, Mpu6050, WheelEncoder
+
+    sp = DEFAULT_PARAMS if sensor_params is None else sensor_params
     cfg = cfg or LoopConfig()
-    n = len(plant.vehicles)
     dt = cfg.dt
-    rate = 1.0 / dt
-    node_imu = ImuNoise(rng, rate)
-    strut_imu = [ImuNoise(rng, rate) for _ in range(n)]
+    side = Side.LOWER
+    node_imu = Mpu6050(rng, sp)
+    imu = {j: Mpu6050(rng, sp) for j in struts}
+    enc = {j: (WheelEncoder(rng, sp), WheelEncoder(rng, sp)) for j in struts}
+    cpr = float(enc[struts[0]][0].cpr)
     node_f = NodeFilter(gain=cfg.node_gain)
-    strut_f = [StrutFilter(gain=cfg.strut_gain, omega_th=cfg.omega_th, spec=spec) for _ in range(n)]
-    ctrl = [ArcController(cfg.gains, spec) for _ in range(n)]
-    pids = [(WheelPid(cfg.counts_per_rev), WheelPid(cfg.counts_per_rev)) for _ in range(n)]
-    recs = [StrutRecord() for _ in range(n)]
-    wp_i = [0] * n
-    wp_t = [0.0] * n
-    hold = [0.0] * n
-    duties = [(0.0, 0.0)] * n
-    # odometry: raw count differences over the same step as the gyro sample (no low-pass, no lag)
-    odo = [(EncoderSpeed(cfg.counts_per_rev), EncoderSpeed(cfg.counts_per_rev)) for _ in range(n)]
-    zero3 = np.zeros(3)
+    sf = {j: StrutFilter(gain=cfg.strut_gain, omega_th=cfg.omega_th, spec=spec) for j in struts}
+    ctrl = {j: ArcController(cfg.gains, spec) for j in struts}
+    pids = {j: (WheelPid(cpr), WheelPid(cpr)) for j in struts}
+    motors = {j: (_Motor(spec, cfg.motor_tau), _Motor(spec, cfg.motor_tau)) for j in struts}
+    recs = {j: StrutRecord() for j in struts}
+    last = dict.fromkeys(struts, (0, 0))
+    wp_i = dict.fromkeys(struts, 0)
+    wp_t = dict.fromkeys(struts, 0.0)
+    hold = dict.fromkeys(struts, 0.0)
+    moving = [j for j in struts if j in waypoints and len(waypoints[j]) > 0]
+    bias_n = np.zeros(3)
+    bias_s = {j: np.zeros(3) for j in struts}
+    n_cal = 0
     t = 0.0
     step = 0
-    moving = [j for j in range(n) if waypoints[j] is not None and len(waypoints[j]) > 0]  # type: ignore[arg-type]
-    limit = max_time_s if max_time_s is not None else 1e9
-    while t < limit:
-        done = all(wp_i[j] >= len(waypoints[j]) for j in moving)  # type: ignore[arg-type]
+    for j in struts:  # encoder start counts
+        a = world.wheel_angles(j, side)
+        last[j] = (enc[j][0].update(a[0]), enc[j][1].update(a[1]))
+    while t < max_time_s:
+        done = all(wp_i[j] >= len(waypoints[j]) for j in moving)
         if done and t > cfg.settle_s + 1.0:
             break
-        plant.step(duties, dt)
+        world.step(dt)
         t += dt
         step += 1
-        # node IMU and filter (the node is fixed: no rotation, gravity only)
-        g_n, a_n = node_imu.read(zero3, quat.rotate(quat.conj(plant.q_e_n), [0.0, 0.0, 9.80665]))
-        ne = node_f.update(g_n, a_n, dt)
+        calibrating = t <= cfg.settle_s
+        g_n, a_n = node_imu.read(world.omega_n(node_id), world.specific_force_n(node_id), dt)
+        if calibrating:
+            n_cal += 1
+            bias_n += (g_n - bias_n) / n_cal
+        ne = node_f.update(g_n - bias_n, a_n, dt)
         q_h_n = ne.q_h_n
         loc = step % cfg.loc_every == 0
-        meas = measure(plant, range(n)) if loc else []
-        for j in range(n):
-            v = plant.vehicles[j]
-            # the node is fixed, so the strut's rate w.r.t. E is its rate w.r.t. N
-            g_s, a_s = strut_imu[j].read(v.omega_rel_s, plant.specific_force_s(j))
-            # encoder counts -> wheel speeds (the PID's speed estimator)
-            cl = math.floor(v.wheel_angle[0] * cfg.counts_per_rev / (2.0 * math.pi))
-            cr = math.floor(v.wheel_angle[1] * cfg.counts_per_rev / (2.0 * math.pi))
-            z_h = None
-            if loc:
-                p = meas[j]
-                z_h = z_meas_h(p, Side.LOWER, q_h_n)
-            wheels = (odo[j][0].update(cl, dt), odo[j][1].update(cr, dt))
-            est = strut_f[j].update(g_s, a_s, wheels, q_h_n, g_n, z_h, dt, Side.LOWER)
-            q_true = plant.q_h_s(j)
+        meas = measure(world, node_id, [(j, side) for j in struts]) if loc else []
+        for k, j in enumerate(struts):
+            g_s, a_s = imu[j].read(world.omega_s(j), world.specific_force_s(j), dt)
+            if calibrating:
+                bias_s[j] += (g_s - bias_s[j]) / n_cal
+            ang = world.wheel_angles(j, side)
+            cl, cr = enc[j][0].update(ang[0]), enc[j][1].update(ang[1])
+            k_rad = 2.0 * math.pi / cpr / dt
+            wheels = ((cl - last[j][0]) * k_rad, (cr - last[j][1]) * k_rad)
+            last[j] = (cl, cr)
+            p = meas[k] if loc else None
+            z_h = None if p is None else z_meas_h(p, side, q_h_n)
+            est = sf[j].update(g_s - bias_s[j], a_s, wheels, q_h_n, g_n - bias_n, z_h, dt, side)
+            q_true = world.q_h_s(j, node_id)
             z_true = quat.rotate(q_true, [0.0, 0.0, 1.0])
-            scored = t > cfg.settle_s
             r = recs[j]
-            if scored:
+            if not calibrating:
                 r.steps += 1
                 r.degraded_steps += int(est.degraded)
                 r.gyro_steps += int(est.omega_source == 1)
@@ -237,25 +296,26 @@ def run_loop(
                 if z_h is not None:
                     r.z_meas.append(float(quat.central_angle(z_h, z_true)))
                     r.z_est.append(float(quat.central_angle(est.z_est_h, z_true)))
-            if loc:
+            if p is not None:
                 if r.p_first is None:
-                    r.p_first = meas[j]
+                    r.p_first = p
                 elif j not in moving:
-                    r.variation.append(float(quat.central_angle(meas[j], r.p_first)))
-            # controller on the estimate (Fig. 10), then wheel PIDs on the encoders
+                    r.variation.append(float(quat.central_angle(p, r.p_first)))
+            # controller on the estimate (Fig. 10), wheel PIDs on the encoder counts
             wl_t = wr_t = 0.0
-            if j in moving and t > cfg.settle_s and wp_i[j] < len(waypoints[j]):  # type: ignore[arg-type]
-                target = waypoints[j][wp_i[j]]  # type: ignore[index]
+            if j in moving and not calibrating and wp_i[j] < len(waypoints[j]):
+                target = waypoints[j][wp_i[j]]
                 if hold[j] > 0.0:
                     hold[j] -= dt
                 else:
-                    cmd = ctrl[j].command(est.q_h_s, target, Side.LOWER)
+                    cmd = ctrl[j].command(est.q_h_s, target, side)
                     wp_t[j] += dt
                     if cmd.done:
                         r.reached.append(float(quat.central_angle(z_true, target)))
+                        r.reached_est.append(cmd.theta)
                         wp_i[j] += 1
                         wp_t[j] = 0.0
-                        hold[j] = cfg.hold_s
+                        hold[j] = dwell.get(j, 0.0)
                         ctrl[j].reset()
                     elif wp_t[j] > cfg.waypoint_timeout_s:
                         r.timeouts += 1
@@ -264,104 +324,167 @@ def run_loop(
                         ctrl[j].reset()
                     else:
                         wl_t, wr_t = cmd.wheel_left, cmd.wheel_right
-            pl, pr = pids[j]
-            ol = pl.update(wl_t, cl, dt)
-            orr = pr.update(wr_t, cr, dt)
-            duties[j] = (ol.command, orr.command)
+            ol = pids[j][0].update(wl_t, cl, dt)
+            orr = pids[j][1].update(wr_t, cr, dt)
+            wl = motors[j][0].step(ol.command, dt)
+            wr = motors[j][1].step(orr.command, dt)
+            world.set_wheel_speeds(j, side, wl, wr)
     return recs
 
 
-def _odometry_errors(rng: np.random.Generator) -> dict[str, Any]:
-    """Systematic odometry errors of the fallback plant: wheel radii ±2 % (1σ 1 %: polyurethane
-    tyres, tolerance and load), wheel interval 1σ 2 % (contact patch width)."""
-    return {
-        "wheel_radius_scale": (
-            1.0 + 0.01 * rng.standard_normal(),
-            1.0 + 0.01 * rng.standard_normal(),
-        ),
-        "interval_scale": 1.0 + 0.02 * rng.standard_normal(),
-    }
+def _scenario(name: str, seed: int) -> tuple[Any, Any]:
+    from freesn_sim.scenario import load_scenario
+
+    sc = load_scenario(name)
+    return sc, sc.build_world(seed=seed)
 
 
-def single_strut(rng: np.random.Generator, cfg: LoopConfig | None = None) -> dict[str, Any]:
-    """Table II on the helix: one strut on a fixed node (tilted 3° like a base on a real bench)."""
-    q_e_n = quat.from_axis_angle([1.0, 0.3, 0.0], math.radians(3.0))
-    wps = helix_waypoints()
-    plant = KinematicPlant(q_e_n, [(wps[0], 0.3)], **_odometry_errors(rng))
-    measure, _ = truth_noise_measure(rng)
-    recs = run_loop(plant, [wps[1:]], measure, rng, cfg)
-    return recs[0].summary()
+def single_strut(
+    rng: np.random.Generator,
+    seed: int = 0,
+    cfg: LoopConfig | None = None,
+    sensor_params: Any = None,
+    max_time_s: float = 1e9,
+    measure: Measure | None = None,
+) -> dict[str, Any]:
+    """Table II on the ``single-strut`` scenario (helix of Fig. 14)."""
+    sc, world = _scenario("single-strut", seed)
+    m = sc.motions[0]
+    recs = run_world(
+        world, m.node, [m.strut], {m.strut: m.waypoints}, {m.strut: m.dwell_s},
+        measure or truth_noise_measure(rng), rng, cfg, max_time_s=max_time_s,
+        sensor_params=sensor_params,
+    )  # fmt: skip
+    return recs[m.strut].summary()
 
 
-def five_struts(rng: np.random.Generator, cfg: LoopConfig | None = None) -> dict[str, Any]:
-    """Table III: a still central strut at the top and four struts looping around colatitude 65°."""
-    q_e_n = quat.from_axis_angle([1.0, 0.3, 0.0], math.radians(3.0))
-    centres = [
-        np.array(
-            [math.sin(math.radians(65)) * math.cos(a), math.sin(math.radians(65)) * math.sin(a),
-             math.cos(math.radians(65))]
-        )
-        for a in np.radians([0.0, 90.0, 180.0, 270.0])
-    ]  # fmt: skip
-    wps = [circle_waypoints(c, 7.0, 8) for c in centres]
-    placements = [(np.array([0.0, 0.0, 1.0]), 0.0)] + [(w[0], 1.0) for w in wps]
-    plant = KinematicPlant(q_e_n, placements, **_odometry_errors(rng))
-    measure, _ = truth_noise_measure(rng)
-    recs = run_loop(plant, [None, *(w[1:] for w in wps)], measure, rng, cfg)
+def five_struts(
+    rng: np.random.Generator,
+    seed: int = 0,
+    cfg: LoopConfig | None = None,
+    sensor_params: Any = None,
+    max_time_s: float = 1e9,
+    measure: Measure | None = None,
+) -> dict[str, Any]:
+    """Table III on the ``five-struts`` scenario: centre strut still, four struts on loops."""
+    sc, world = _scenario("five-struts", seed)
+    node = sc.motions[0].node
+    struts = sorted(s.id for s in sc.struts)
+    wps = {m.strut: m.waypoints for m in sc.motions}
+    dw = {m.strut: m.dwell_s for m in sc.motions}
+    recs = run_world(
+        world, node, struts, wps, dw, measure or truth_noise_measure(rng), rng, cfg,
+        max_time_s=max_time_s, sensor_params=sensor_params,
+    )  # fmt: skip
+    movers = [j for j in struts if j in wps]
+    still = [j for j in struts if j not in wps]
     per = []
-    for k, r in enumerate(recs[1:], start=1):
-        s = r.summary()
+    for j in movers:
+        s = recs[j].summary()
         per.append(
             {
-                "strut": k,
+                "strut": j,
                 "z_meas_central_deg": s["z_meas_central_deg"],
                 "z_est_central_deg": s["z_est_central_deg"],
                 "geodesic_deg": s["geodesic_deg"],
                 "controller": s["controller"],
             }
         )
-    allm = [x for r in recs[1:] for x in r.z_meas]
-    alle = [x for r in recs[1:] for x in r.z_est]
-    allg = [x for r in recs[1:] for x in r.geodesic]
-    c = recs[0].summary()
-    return {
+
+    def cat(key: str) -> list[float]:
+        return [x for j in movers for x in getattr(recs[j], key)]
+
+    out: dict[str, Any] = {
         "per_strut": per,
         "overall": {
-            "z_meas_central_deg": deg_stats(allm),
-            "z_est_central_deg": deg_stats(alle),
-            "geodesic_deg": deg_stats(allg),
-        },
-        "central_strut": {
-            "measurement_variation_deg": deg_stats(recs[0].variation),
-            "geodesic_deg": c["geodesic_deg"],
-            "degraded_6axis_fraction": c["degraded_6axis_fraction"],
+            "z_meas_central_deg": deg_stats(cat("z_meas")),
+            "z_est_central_deg": deg_stats(cat("z_est")),
+            "geodesic_deg": deg_stats(cat("geodesic")),
         },
     }
+    for j in still:
+        c = recs[j].summary()
+        out.setdefault("still_struts", []).append(
+            {
+                "strut": j,
+                "measurement_variation_deg": deg_stats(recs[j].variation),
+                "geodesic_deg": c["geodesic_deg"],
+                "degraded_6axis_fraction": c["degraded_6axis_fraction"],
+            }
+        )
+    return out
 
 
-def evaluate(seed: int = 0) -> dict[str, Any]:
-    """The whole evaluation as one JSON-able dict."""
+def evaluate(
+    seed: int = 0,
+    cfg: LoopConfig | None = None,
+    accel_bias_mg: float | None = None,
+    max_time_s: float = 1e9,
+) -> dict[str, Any]:
+    """The whole evaluation as one JSON-able dict.
+
+    ``accel_bias_mg``: 1σ accelerometer bias (mg) of every MPU6050, overriding the simulator's
+    default (which models an *uncalibrated* part); e.g. 2 mg for factory-calibrated IMUs.
+    """
+    import dataclasses
+
+    from freesn_sim.sensors import DEFAULT_PARAMS
+
+    sp = DEFAULT_PARAMS
+    if accel_bias_mg is not None:
+        sp = dataclasses.replace(DEFAULT_PARAMS, accel_bias=accel_bias_mg * 1e-3 * 9.80665)
     rng = np.random.default_rng(seed)
-    _, info = truth_noise_measure(rng)
+    cfg = cfg or LoopConfig()
+    make, source, info = _measurement_source(rng)
     return {
-        "measurement_source": "truth+noise",
-        "noise_model": info,
-        "plant": "freesn_agent.filters.plant.KinematicPlant",
+        "measurement_source": source,
+        "measurement_model": info,
+        "plant": "freesn_sim.world.World (scenarios single-strut, five-struts), "
+        "freesn_sim.sensors Mpu6050/WheelEncoder",
+        "imu": {
+            "accel_bias_sigma_mg": sp.accel_bias / 9.80665 * 1e3,
+            "gyro_bias_sigma_deg_s": math.degrees(sp.gyro_bias),
+            "gyro_bias_calibrated_at_rest_s": cfg.settle_s,
+            "encoder_cpr": sp.encoder_cpr,
+        },
+        "filter": {
+            "strut_gain": cfg.strut_gain,
+            "node_gain": cfg.node_gain,
+            "omega_th": cfg.omega_th,
+            "dt_s": cfg.dt,
+            "localisation_hz": 1.0 / (cfg.dt * cfg.loc_every),
+        },
         "seed": seed,
-        "single_strut": single_strut(rng),
-        "five_struts": five_struts(rng),
+        "single_strut": single_strut(rng, seed, cfg, sp, max_time_s, make()),
+        "five_struts": five_struts(rng, seed, cfg, sp, max_time_s, make()),
     }
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--accel-bias-mg",
+        type=float,
+        default=None,
+        help="1σ accelerometer bias in mg (default: the simulator's uncalibrated MPU6050)",
+    )
+    p.add_argument(
+        "--max-time",
+        type=float,
+        default=1e9,
+        help="stop each scenario after this many simulated seconds (default: run to the end)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.seed < 0:
         raise ConfigError("--seed must be >= 0")
-    res = evaluate(args.seed)
+    if args.accel_bias_mg is not None and not args.accel_bias_mg >= 0.0:
+        raise ConfigError("--accel-bias-mg must be >= 0")
+    if not args.max_time > 0.0:
+        raise ConfigError("--max-time must be > 0")
+    res = evaluate(args.seed, accel_bias_mg=args.accel_bias_mg, max_time_s=args.max_time)
     if args.json:
         print(json.dumps(res, indent=2))
     else:

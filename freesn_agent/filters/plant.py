@@ -7,13 +7,9 @@ slip factor, plus an optional injected yaw rate the encoders do not see, integra
 (``q_n_s ← q_n_s ⊗ exp(ω Δt)``, constant ω over the step).  The wheel motors are first-order
 (time constant ``motor_tau``) and saturate at the Table I rated speed.
 
-``ImuNoise`` / ``LocalizationNoise`` are the documented sensor models used when the simulated
-world's own sensor models (``freesn_sim.sensors``) or the shipped localizer are not available:
+``LocalizationNoise`` is the documented ``truth+noise`` localisation model the evaluation uses
+when the shipped localizer is not available:
 
-* IMU (MPU6050 datasheet): gyro rate-noise density 0.005 °/s/√Hz, accelerometer 400 µg/√Hz, both
-  over the Nyquist band of the sample rate; a residual gyro bias of N(0, 0.1 °/s) per axis and a
-  residual accelerometer bias of N(0, 3 mg) per axis (after the usual power-on calibration; the raw
-  datasheet offsets ±20 °/s and ±50 mg are calibrated out on the robot).
 * Localisation (``truth+noise``): the true unit vector rotated by a tangent error that is the sum of
   a *smooth position-dependent bias field* (RMS ``bias_rms``, default 1.7°: the localizer's error is
   mostly systematic, a function of where the array sits over the sensor grid) and *white noise*
@@ -132,30 +128,6 @@ class KinematicPlant:
         up_s = quat.rotate(quat.conj(self.q_e_s(j)), [0.0, 0.0, G])
         out: F64 = up_s + acc_s
         return out
-
-
-@dataclass
-class ImuNoise:
-    """MPU6050-like noise (see the module docstring); draws from ``rng``."""
-
-    rng: np.random.Generator
-    rate_hz: float = 100.0
-    gyro_density: float = math.radians(0.005)  # rad/s/√Hz
-    accel_density: float = 400e-6 * G  # m/s²/√Hz
-    gyro_bias_sigma: float = math.radians(0.1)  # rad/s
-    accel_bias_sigma: float = 3e-3 * G  # m/s²
-    gyro_bias: F64 = field(init=False)
-    accel_bias: F64 = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.gyro_bias = self.rng.normal(0.0, self.gyro_bias_sigma, 3)
-        self.accel_bias = self.rng.normal(0.0, self.accel_bias_sigma, 3)
-
-    def read(self, omega: F64, specific_force: F64) -> tuple[F64, F64]:
-        bw = math.sqrt(0.5 * self.rate_hz)
-        g = omega + self.gyro_bias + self.rng.normal(0.0, self.gyro_density * bw, 3)
-        a = specific_force + self.accel_bias + self.rng.normal(0.0, self.accel_density * bw, 3)
-        return g, a
 
 
 class LocalizationNoise:

@@ -170,6 +170,7 @@ class StrutFilter:
         "_kf",
         "_ks",
         "_since",
+        "_vertical",
         "_w2",
         "gain",
         "max_correction_dt",
@@ -213,6 +214,7 @@ class StrutFilter:
         self.z_timeout = float(z_timeout)
         self.max_correction_dt = float(max_correction_dt)
         self._since = 0.0
+        self._vertical = False
         self.reference: Side | None = None
         self.q: Quat | None = None
         if q0 is not None:
@@ -347,8 +349,7 @@ class StrutFilter:
         if z_h is not None:
             zn = 1.0 / math.sqrt(zx * zx + zy * zy + zz * zz)
             zx, zy, zz = zx * zn, zy * zn, zz * zn
-            if abs(zz) > self._cv:
-                status = Status.DEGRADED_6AXIS
+            self._vertical = abs(zz) > self._cv
             # Eq. 28 (f_z) and Eq. 30ᵀ f_z, added as in Eq. 12
             f0 = 2.0 * (x * z + w * y) - zx
             f1 = 2.0 * (y * z - w * x) - zy
@@ -357,6 +358,9 @@ class StrutFilter:
             g1 += 2.0 * z * f0 - 2.0 * w * f1 - 4.0 * x * f2
             g2 += 2.0 * w * f0 + 2.0 * z * f1 - 4.0 * y * f2
             g3 += 2.0 * x * f0 + 2.0 * y * f1
+        if self._vertical:
+            # the last strut axis measured was near vertical: no yaw information until the next
+            status = Status.DEGRADED_6AXIS
         gn = g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3
         w += dw * dt
         x += dx * dt
