@@ -247,6 +247,8 @@ class CoordinatorCore:
                 )
                 self._connect(now, sid, side, node, t.track_id, pm.EdgeSource.SEARCH)
                 return
+        if not self.identifier.due(now, node, t.track_id):
+            return
         unknown = [
             s
             for s in sorted(self.struts)

@@ -80,6 +80,11 @@ class Identifier:
         self.searched += 1
         return hits[0] if len(hits) == 1 else None
 
+    def due(self, now: float, node: int, track_id: int) -> bool:
+        """Whether (node, track) needs a broadcast now (none yet, or the last one is old)."""
+        p = self.pending.get((node, track_id))
+        return p is None or now - p.last_sent >= self.broadcast_interval
+
     def broadcast(
         self,
         now: float,
