@@ -143,9 +143,12 @@ class StrutFilter:
     Parameters
     ----------
     gain:
-        β of Eq. 8 (rad/s).
+        β of Eq. 8 (rad/s).  The default 0.005 is the best of 0.005/0.01/0.02 on the simulated
+        helix (``freesn eval filters``); a larger β follows the magnetic measurement faster and
+        its noise more.
     omega_th:
         Ω_th of Eq. 14 (rad/s): odometry is trusted while it agrees with the gyros this well.
+        0.02 sits just above the odometry's count quantisation at 100 Hz (8344 counts/rev).
     vertical_threshold:
         Angle (rad) from ±vertical under which ``z_meas_h`` is declared uninformative for yaw
         (``Status.DEGRADED_6AXIS``).
@@ -184,8 +187,8 @@ class StrutFilter:
 
     def __init__(
         self,
-        gain: float = 0.05,
-        omega_th: float = 0.05,
+        gain: float = 0.005,
+        omega_th: float = 0.02,
         vertical_threshold: float = math.radians(10.0),
         q0: VecLike | None = None,
         spec: ModuleSpec = SPEC,
