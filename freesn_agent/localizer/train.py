@@ -67,7 +67,7 @@ class TrainConfig:
 
     epochs: int = 30
     batch: int = 128
-    lr: float = 2e-3
+    lr: float = 3e-3
     lr_final_ratio: float = 0.02
     width: int = 64
     gcn_layers: int = 4

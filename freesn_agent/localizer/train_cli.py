@@ -24,9 +24,13 @@ from ..errors import ConfigError
 HELP = "train the magnetic localizer (GCN, Sec. III-B) and export it as ONNX"
 
 #: strut ids whose manufacturing variation the shipped model is trained on
-TRAIN_STRUTS = tuple(range(24))
-DEFAULT_SAMPLES = 40_000
-DEFAULT_EPOCHS = 30
+TRAIN_STRUTS = tuple(range(8))
+#: variation population of the training struts (evaluation uses another)
+TRAIN_VARIATION_SEED = 0
+#: simulated nodes (per-sensor offset/gain/misalignment draws) the training samples share
+TRAIN_NODES = 8
+DEFAULT_SAMPLES = 16_000
+DEFAULT_EPOCHS = 10
 DEFAULT_SEED = 0
 
 
@@ -37,7 +41,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=DEFAULT_SEED, help="data, init and shuffle seed")
     p.add_argument("--out", default="models/localizer.onnx", help="ONNX file to write")
     p.add_argument("--data", default=None, help="train on this data file (.npz) instead")
-    p.add_argument("--width", type=int, default=64, help="hidden width")
+    p.add_argument("--width", type=int, default=48, help="hidden width")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument(
         "--multi-share",
@@ -57,12 +61,17 @@ def simulate(samples: int, seed: int, multi_share: float = 0.0) -> Any:
     from .datafile import LocalizerData
 
     n_multi = round(samples * multi_share)
-    parts = [generate(samples - n_multi, n_arrays=1, strut_ids=TRAIN_STRUTS, seed=seed)]
+    kw: dict[str, Any] = {
+        "strut_ids": TRAIN_STRUTS,
+        "variation_seed": TRAIN_VARIATION_SEED,
+        "n_nodes": TRAIN_NODES,
+    }
+    parts = [generate(samples - n_multi, n_arrays=1, seed=seed, **kw)]
     if n_multi:
         for j, k in enumerate((2, 3, 5)):
             n = n_multi // 3 + (1 if j < n_multi % 3 else 0)
             if n:
-                parts.append(generate(n, n_arrays=k, strut_ids=TRAIN_STRUTS, seed=seed + 1 + j))
+                parts.append(generate(n, n_arrays=k, seed=seed + 1 + j, **kw))
     if len(parts) == 1:
         return parts[0]
     a = max(p.max_arrays for p in parts)
@@ -112,7 +121,9 @@ def run(args: argparse.Namespace) -> int:
             "source": "freesn_sim.dataset.generate",
             "samples": len(data),
             "arrays": "1" if args.multi_share == 0 else f"1 + {args.multi_share:.0%} with 2/3/5",
-            "strut_ids": [TRAIN_STRUTS[0], TRAIN_STRUTS[-1]],
+            "strut_ids": list(TRAIN_STRUTS),
+            "variation_seed": TRAIN_VARIATION_SEED,
+            "n_nodes": TRAIN_NODES,
             "seed": args.seed,
             "generator_meta": data.meta,
         }
