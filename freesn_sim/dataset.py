@@ -50,7 +50,7 @@ from .variation import StrutVariation
 
 F64 = NDArray[np.float64]
 
-GENERATOR = "freesn_sim.dataset v1"
+GENERATOR = "freesn_sim.dataset v2"  # bump when the physics changes: keys the table cache
 
 #: Highest magnet height (m) at which a connector is taken to stay attached.  Assumed: half of
 #: the lifter's upper range (Table I, 10 mm); Fig. 2a shows the attraction falling steeply with
@@ -153,7 +153,7 @@ class ResponseTable:
         spec: ModuleSpec = SPEC,
         tgrid: TableGrid | None = None,
     ) -> ResponseTable:
-        """Compute the table (≈ 0.5 s per gap value at l_max = 160 on one core)."""
+        """Compute the table (≈ 1 s CPU per gap value at l_max = 160 on one core)."""
         tg = tgrid or TableGrid()
         theta = tg.theta.copy()
         theta[0] = 1e-4  # the pole itself is singular in (θ, φ); 1e-4 rad = 5 nm at r_s

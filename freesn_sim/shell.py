@@ -13,17 +13,23 @@ computes that normal flux density from the free-space source field in two steps:
    For l = 1 this is the classic spherical-shield factor 9μ / [(2μ+1)(μ+2) − 2(μ−1)²(a/b)³]
    (e.g. Jackson, *Classical Electrodynamics*, 3rd ed., Sec. 5.12).
 
-2. **Saturation** (thin-sheet flux capacity): the steel diverts the normal flux it shields,
-   ``d = B_r,free − B_r,lin``, sideways through the sheet.  Around a pole patch of radius ρ the
-   sheet can carry at most ``2π ρ t B_s`` through the patch perimeter, so it can divert a normal
-   flux density of at most ``d_c = κ · 2 t B_s / ρ`` (t thickness, B_s saturation flux density,
-   ρ the magnet radius, κ a calibration factor).  The diverted part is limited smoothly,
-   ``d_sat = d_c tanh(d / d_c)``; the rest passes through as through a saturated (μ_diff ≈ 1) sheet:
+2. **Saturation** (thin-sheet flux capacity): the linear sheet carries away, sideways, the normal
+   flux density ``D = Σ_l (α_l − T_l) B_r,free,l`` — the flux arriving at its outer surface (the
+   incident field concentrated by α_l, → (2l+1)/l for a high-μ shell: the magnetic mirror, see
+   :func:`shell_response`) minus what it transmits.  Around a pole patch of radius ρ the sheet
+   can carry at most ``2π ρ t B_s`` through the patch perimeter, so it can take up at most
+   ``d_c = κ · 2 t B_s / ρ`` (t thickness, B_s saturation flux density, ρ the magnet radius, κ a
+   calibration factor).  Where the load exceeds that, only the fraction
+   ``s = tanh(D/d_c) / (D/d_c)`` of the linear shielding ``d = B_r,free − B_r,lin`` happens; the
+   rest passes as through saturated (μ_diff ≈ 1) steel:
 
-       B_r,in(a) = B_r,free(a) − d_c tanh((B_r,free(a) − B_r,lin(a)) / d_c).
+       B_r,in(a) = B_r,free(a) − s · (B_r,free(a) − B_r,lin(a)).
 
-   For |d| ≪ d_c (the earth's field, far sensors) this is the linear shell to O((d/d_c)²); for
-   |d| ≫ d_c (under the magnets) the shell removes only ``d_c``.  μ → 1 gives d = 0: free space.
+   For |D| ≪ d_c (the earth's field, far sensors) this is the linear shell to O((D/d_c)²); for
+   |D| ≫ d_c (under the magnets) s → d_c/|D| and the steel is nearly transparent.  μ → 1 gives
+   T_l = α_l = 1: D = d = 0, free space.  The incident field is sampled at the inner radius a;
+   at the 5 mm pole scale the 0.8 mm to the outer surface matters little, sub-mm structure is
+   smoothed.
 
 The interior field is then the harmonic (Neumann) extension of ``B_r,in(a)``: per order l,
 ``B = −∇Φ`` with ``Φ_lm = −(a/l) c_lm (r/a)^l Y_lm``.  It is curl- and divergence-free by
@@ -33,10 +39,11 @@ Numerics: ``B_r`` is sampled on a Gauss–Legendre × uniform-longitude grid of 
 (``l_max + 1`` latitudes × ``2 l_max + 2`` longitudes) in a *computation frame* C, transformed
 with an FFT in longitude and a Legendre quadrature in latitude (orthonormal associated Legendre
 functions from scipy).  At the sensor radius order l is damped by (r_s/a)^(l−1) = 0.895^(l−1), so
-``l_max`` = 160 leaves ≈ 2e-8 of the highest order; the saturated field converges to ≈ 0.3 %
-(l_max 120 → 160 → 200: 23.71, 23.94, 23.98 mT at the nearest sensor) and the μ = 1 model equals
-magpylib to ≈ 1e-9 T because the free-space part is kept exact (see
-:meth:`ShellModel.correction_coefficients`).
+truncation alone would leave ≈ 2e-8 of the highest order at l_max 160.  At contact the saturated field converges more slowly than that because the surface function has
+sub-mm structure that aliases on the quadrature grid; the error shows as a dependence on the
+computation frame: nearest sensor at contact 38.34–38.69 mT over four frames at l_max 128, within
+47 µT (0.12 %) at 160 (the default) and 7 µT at 200.  The μ = 1 model equals magpylib to ≈ 1e-8 T
+because the free-space part is kept exact (see :meth:`ShellModel.correction_coefficients`).
 """
 
 from __future__ import annotations
@@ -71,6 +78,32 @@ def transmission(l: F64 | int, mu: float, a: float, b: float) -> F64:
     return out
 
 
+def shell_response(l: int, mu: float, a: float, b: float) -> tuple[float, float]:
+    """``(T_l, α_l)`` of a linear shell for an outside source of order ``l`` ≥ 1.
+
+    Solves the four interface conditions (continuity of the potential and of μ ∂Φ/∂r at r = a
+    and r = b) for the potentials ``Φ = r^l + e r^-(l+1)`` (r > b), ``f r^l + g r^-(l+1)``
+    (a < r < b), ``T r^l`` (r < a).  ``T_l`` equals :func:`transmission`; ``α_l`` is the normal
+    flux density just outside the shell over the incident one, the *flux concentration* the
+    sheet has to carry away: 1 for μ = 1, → (2l+1)/l for μ → ∞ (3 for a uniform field, 2 for
+    local sources, the magnetic mirror of a high-μ surface).
+    """
+    x = a / b  # radii in units of b
+    lf = float(l)
+    m = np.array(
+        [
+            [1.0, -1.0, -1.0, 0.0],  # Φ continuous at b: 1 + e = f + g
+            [-(lf + 1), -mu * lf, mu * (lf + 1), 0.0],  # μ∂Φ/∂r at b: l − (l+1)e = μ(l f − (l+1) g)
+            [0.0, x**lf, x ** (-lf - 1), -(x**lf)],  # Φ continuous at a
+            [0.0, mu * lf * x ** (lf - 1), -mu * (lf + 1) * x ** (-lf - 2), -lf * x ** (lf - 1)],
+        ]
+    )
+    rhs = np.array([-1.0, -lf, 0.0, 0.0])
+    e, _f, _g, t = np.linalg.solve(m, rhs)
+    alpha = 1.0 - (lf + 1.0) / lf * e
+    return float(t), float(alpha)
+
+
 @dataclass(frozen=True)
 class ShellParams:
     """Parameters of the shell model, each with its source (PHYSICS.md, "Shell")."""
@@ -84,11 +117,12 @@ class ShellParams:
     b_sat: float = 2.0
     # Pole patch radius ρ in d_c = κ·2·t·B_s/ρ: the magnet radius (Table I, D = 10 mm).
     pole_radius: float = 0.005
-    # Calibration factor κ of the flux capacity.  κ = 1 is the bare perimeter argument (no
-    # fitting); PHYSICS.md discusses why the real value may differ (μ_diff > 1 in the saturated
-    # region, opposite poles 10 mm apart).  With κ = 1 the nearest sensor reads ≈ 24 mT with the
-    # magnets touching the shell, inside the MLX90393's range, as the paper's working node implies.
-    capacity_factor: float = 1.0
+    # Calibration factor κ of the flux capacity d_c = κ·2·t·B_s/ρ.  κ = 1 is the bare perimeter
+    # argument; it puts 63 mT on the nearest sensor at contact, beyond the MLX90393's 50 mT.
+    # κ = 1.5 (d_c = 0.96 T) is calibrated so that the nearest sensor stays within range at every
+    # attached height (38.6 mT at contact), as the paper's working node implies; PHYSICS.md says
+    # why the real shell probably leaks more.
+    capacity_factor: float = 1.5
     saturation: bool = True  # False: the linear shell only (for tests and comparison)
     l_max: int = 160  # highest multipole order kept (see module docstring)
 
@@ -113,6 +147,10 @@ class ShellModel:
             raise ValueError("ShellParams.mu_r must be ≥ 1")
         self.l = np.arange(lm + 1, dtype=np.float64)
         self.T = transmission(self.l, self.params.mu_r, self.a, self.b)  # (L+1,)
+        # flux concentration α_l at the outer surface (l = 0 carries no flux: 1)
+        self.alpha = np.ones(lm + 1)
+        for l in range(1, lm + 1):
+            self.alpha[l] = shell_response(l, self.params.mu_r, self.a, self.b)[1]
         x, w = roots_legendre(lm + 1)
         self._x = x  # cos θ of the latitude nodes
         self._w = w
@@ -171,16 +209,20 @@ class ShellModel:
         """Coefficients of the shell's correction to the normal field on r = a.
 
         ``br_free (..., nθ, nφ)`` is the free-space ``B_r(a)`` (T) on the surface grid.  Returns
-        the coefficients of ``B_r,in(a) − B_r,free(a) = −d_c tanh(d / d_c)`` (saturating) or
-        ``−d`` (linear), with ``d = B_r,free − Σ_l T_l B_r,free,l`` (module docstring).  The
-        interior field is the free-space field plus the harmonic extension of this correction;
-        writing it as a correction keeps the near-singular free-space part exact (magpylib).
+        the coefficients of ``B_r,in(a) − B_r,free(a) = −s · d`` with the linear shielding
+        ``d = B_r,free − Σ_l T_l B_r,free,l`` and the saturation fraction
+        ``s = tanh(D / d_c) / (D / d_c)`` of the sheet's load ``D = Σ_l (α_l − T_l) B_r,free,l``
+        (``s = 1``: linear shell; the module docstring explains it).  The interior field is the
+        free-space field plus the harmonic extension of this correction; writing it as a
+        correction keeps the near-singular free-space part exact (magpylib).
         """
         c_free = self.analyse(br_free)
         d = br_free - self.synthesise_grid(c_free * self.T[:, None])
         if self.params.saturation:
-            dc = self.capacity
-            corr = -dc * np.tanh(d / dc)
+            load = self.synthesise_grid(c_free * (self.alpha - self.T)[:, None]) / self.capacity
+            small = np.abs(load) < 1e-6
+            s = np.where(small, 1.0 - load**2 / 3.0, np.tanh(load) / np.where(small, 1.0, load))
+            corr = -s * d
         else:
             corr = -d
         c = self.analyse(corr)

@@ -121,7 +121,7 @@ def test_table_matches_direct_model() -> None:
     var = StrutVariation.draw(2, 0)
     # the default angular grid and gap steps, gaps 0-2 mm only
     tg = TableGrid(gap_segments=((0.001, 0.000125),))
-    shell = ShellModel()  # l_max 160: the two computation frames agree only when converged
+    shell = ShellModel()  # default l_max: the two computation frames agree only when converged
     table = ResponseTable.build(var, Side.UPPER, shell, tgrid=tg)
     model = NodeFieldModel(shell=shell, earth_field_w=(0.0, 0.0, 0.0))
     rng = np.random.default_rng(8)
@@ -137,8 +137,8 @@ def test_table_matches_direct_model() -> None:
         R = pose.R_n_v()
         tab = table.lookup(sites @ R, np.full(42, pose.gap())) @ R.T
         worst = max(worst, float(np.max(np.abs(tab - direct)) / np.max(np.abs(direct))))
-    # ≈ 0.3 %: the shell model's own discretisation error at contact (l_max 160 vs 200 differ by
-    # 0.2 % at the nearest sensor), which differs between the two computation frames
+    # the shell model's own discretisation error at contact differs between the two computation
+    # frames (≈ 0.1-0.2 % at l_max 160, shell.py docstring) plus the table's interpolation
     assert worst < 5e-3
 
 

@@ -221,3 +221,17 @@ def test_arrays_interact_through_saturation() -> None:
         - lin.field_at_sensors(poses[1:])
     )
     assert np.max(np.abs(d_lin)) < 1e-12
+
+
+def test_shell_response_solve() -> None:
+    from freesn_sim.shell import shell_response
+
+    a, b = SPEC.shell_inner_radius, SPEC.node_radius
+    for l in (1, 2, 8, 40, 120):
+        t, alpha = shell_response(l, 1000.0, a, b)
+        assert t == pytest.approx(float(transmission(l, 1000.0, a, b)), rel=1e-9)
+        # flux concentration: between 1 and the μ → ∞ limit (2l+1)/l, close to it at μ = 1000
+        assert 0.9 * (2 * l + 1) / l < alpha <= (2 * l + 1) / l
+    assert shell_response(3, 1.0, a, b) == pytest.approx((1.0, 1.0))
+    # a solid μ → ∞ sphere concentrates a uniform field 3×
+    assert shell_response(1, 1e9, 1e-9, 1.0)[1] == pytest.approx(3.0, rel=1e-6)
