@@ -68,7 +68,7 @@ class EvalConfig:
     sample_s: float = 0.1
     dwell_s: float | None = None  # per waypoint; default: the scenario's
     max_time_s: float = 120.0
-    settle_s: float = 3.0  # filters: not scored while they converge from their first samples
+    settle_s: float = 3.0  # filters: held still (gyro bias calibration, convergence), not scored
     noise: NoiseModel = field(default_factory=NoiseModel)
     params: OptimiseParams = field(default_factory=OptimiseParams)
 
@@ -108,9 +108,16 @@ def world_truth(world: Any, root: int, node: int) -> tuple[F64, F64]:
     return p, quat.mul(q_r, world.q_w_n(node))
 
 
-def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_step: Callable[[Any, int], None]) -> int:
-    """Run the scenario's motions (all vehicles towards waypoint k together), calling
-    ``on_step(world, k)`` after every step k = 1, 2, ...; returns the number of steps."""
+def _drive(
+    world: Any,
+    scenario: Any,
+    cfg: EvalConfig,
+    on_step: Callable[[Any, int], None],
+    hold_steps: int = 0,
+) -> int:
+    """Run the scenario's motions (all vehicles towards waypoint k together) after holding still
+    for ``hold_steps``, calling ``on_step(world, k)`` after every step k = 1, 2, ...; returns the
+    number of steps."""
     from freesn_agent.control.arc import ArcController
 
     motions = list(scenario.motions)
@@ -123,6 +130,13 @@ def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_step: Callable[[Any, i
     k = wp = 0
     t_wp = 0.0
     while wp < n_wp and k * cfg.dt < cfg.max_time_s:
+        if k < hold_steps:
+            for m in motions:
+                world.set_wheel_speeds(m.strut, m.side, 0.0, 0.0)
+            world.step(cfg.dt)
+            k += 1
+            on_step(world, k)
+            continue
         done = True
         for m, c, nid in zip(motions, ctl, nodes, strict=True):
             cmd = c.command(world.q_h_s(m.strut, nid), m.waypoints[wp], m.side)
@@ -143,43 +157,84 @@ def _drive(world: Any, scenario: Any, cfg: EvalConfig, on_step: Callable[[Any, i
 class FilterBank:
     """The module filters of :mod:`freesn_agent.filters` running on the simulated world's sensors.
 
-    Per node a :class:`~freesn_agent.filters.node.NodeFilter` on a noisy MPU6050
-    (:class:`~freesn_agent.filters.plant.ImuNoise`); per strut a
-    :class:`~freesn_agent.filters.strut.StrutFilter` on its IMU, its reference vehicle's encoder
-    rates and the magnetic localisation of its reference node
-    (:class:`~freesn_agent.filters.plant.LocalizationNoise`: a smooth per-node bias field plus white
-    noise, at 20 Hz); per two-ended strut a :class:`~freesn_agent.filters.yaw.YawFilter` (Eq. 16-19)
-    fed with both nodes' localisation of the strut and the relative rates of Eq. 17.  Each filter
-    defines its own H frame yaw; :func:`align_to_world` removes the root's gauge before scoring.
+    Per node a :class:`~freesn_agent.filters.node.NodeFilter` on a simulated MPU6050
+    (:class:`freesn_sim.sensors.Mpu6050`: noise, bias, bias walk, LSB); per strut a
+    :class:`~freesn_agent.filters.strut.StrutFilter` on its own MPU6050, the quadrature encoder
+    counts of its reference vehicle (:class:`freesn_sim.sensors.WheelEncoder`) and 20 Hz magnetic
+    localisation of its reference node (:class:`~freesn_agent.filters.plant.LocalizationNoise`: a
+    smooth bias field per strut-node contact plus white noise); per two-ended strut a
+    :class:`~freesn_agent.filters.yaw.YawFilter` (Eq. 16-19) fed with both nodes' localisation of
+    the strut and the relative rates of Eq. 17.  Gyro biases are estimated as the mean over the
+    first ``calib_steps`` (the modules held still) and subtracted; gains are those of
+    :class:`freesn_agent.filters.evaluate.LoopConfig`.  Each filter defines its own H-frame yaw;
+    :func:`align_to_world` removes the root's gauge before scoring.
     """
 
-    def __init__(self, world: Any, topo: Topology, rng: np.random.Generator, loc_every: int = 5):
+    def __init__(
+        self,
+        world: Any,
+        topo: Topology,
+        rng: np.random.Generator,
+        loc_every: int = 5,
+        calib_steps: int = 0,
+    ) -> None:
         from freesn_agent.filters.node import NodeFilter
-        from freesn_agent.filters.plant import ImuNoise, LocalizationNoise
+        from freesn_agent.filters.plant import LocalizationNoise
         from freesn_agent.filters.strut import StrutFilter
         from freesn_agent.filters.yaw import YawFilter
+        from freesn_sim.sensors import Mpu6050, WheelEncoder
 
+        node_gain, strut_gain, omega_th = 0.033, 0.05, 0.05  # the filters' defaults
+        try:  # the gains the filters' own evaluation is tuned with
+            from freesn_agent.filters.evaluate import LoopConfig
+
+            lc = LoopConfig()
+            node_gain, strut_gain, omega_th = lc.node_gain, lc.strut_gain, lc.omega_th
+        except (ImportError, AttributeError):
+            pass
         self.world, self.topo, self.loc_every = world, topo, loc_every
+        self.calib_steps = calib_steps
         self.nodes = topo.nodes()
         self.struts = topo.struts()
-        self.node_f = {n: NodeFilter() for n in self.nodes}
-        self.node_imu = {n: ImuNoise(rng) for n in self.nodes}
-        self.loc = {n: LocalizationNoise(rng) for n in self.nodes}
-        self.strut_f = {s: StrutFilter() for s in self.struts}
-        self.strut_imu = {s: ImuNoise(rng) for s in self.struts}
+        self.node_f = {n: NodeFilter(gain=node_gain) for n in self.nodes}
+        self.node_imu = {n: Mpu6050(rng) for n in self.nodes}
+        self.strut_f = {s: StrutFilter(gain=strut_gain, omega_th=omega_th) for s in self.struts}
+        self.strut_imu = {s: Mpu6050(rng) for s in self.struts}
+        self.bias: dict[tuple[str, int], F64] = {}
         self.ref = {s: topo.reference_node(s) for s in self.struts}
         self.ref_side = {
             s: Side.LOWER if topo.attachment(s, Side.LOWER) is not None else Side.UPPER
             for s in self.struts
         }
+        # one localisation bias field per (strut, node) contact
+        self.loc = {
+            (s, n): LocalizationNoise(rng)
+            for s in self.struts
+            for d in Side
+            if (n := topo.attachment(s, d)) is not None
+        }
         self.two = [s for s in self.struts if all(topo.attachment(s, d) for d in Side)]
         self.yaw_f = {s: YawFilter() for s in self.two}
-        self.angles = {s: world.wheel_angles(s, self.ref_side[s]) for s in self.struts}
+        self.enc = {s: (WheelEncoder(rng), WheelEncoder(rng)) for s in self.struts}
+        self.counts = {s: self._counts(s) for s in self.struts}
         self.q_h_n: dict[int, F64] = {}
         self.q_h_s: dict[int, F64] = {}
         self.psi: dict[int, float] = {}
         self.yaw_var: dict[int, float] = dict.fromkeys(self.two, math.inf)
         self.k = 0
+
+    def _counts(self, s: int) -> tuple[int, int]:
+        ang = self.world.wheel_angles(s, self.ref_side[s])
+        e = self.enc[s]
+        return e[0].update(float(ang[0])), e[1].update(float(ang[1]))
+
+    def _gyro(self, key: tuple[str, int], g: F64) -> F64:
+        """Gyro minus its bias, estimated as the mean over the still start (calib_steps)."""
+        b = self.bias.setdefault(key, np.zeros(3))
+        if self.k <= self.calib_steps:
+            b += (g - b) / self.k
+        out: F64 = g - b
+        return out
 
     def step(self, dt: float) -> None:
         """Feed one period of sensor samples (call after ``world.step(dt)``)."""
@@ -191,23 +246,29 @@ class FilterBank:
         loc_now = self.k % self.loc_every == 0
         gyro_n = {}
         for n in self.nodes:
-            g, a = self.node_imu[n].read(w.omega_n(n), w.specific_force_n(n))
+            g, a = self.node_imu[n].read(w.omega_n(n), w.specific_force_n(n), dt)
+            g = self._gyro(("n", n), g)
             gyro_n[n] = g
             self.q_h_n[n] = np.asarray(self.node_f[n].update(g, a, dt).q_h_n)
         for s in self.struts:
             ref, side = self.ref[s], self.ref_side[s]
-            g, a = self.strut_imu[s].read(w.omega_s(s), w.specific_force_s(s))
-            ang = w.wheel_angles(s, side)
-            wheels = (ang - self.angles[s]) / dt
-            self.angles[s] = ang
+            g, a = self.strut_imu[s].read(w.omega_s(s), w.specific_force_s(s), dt)
+            g = self._gyro(("s", s), g)
+            counts = self._counts(s)
+            k_rad = self.enc[s][0].rad_per_count / dt
+            wheels = (
+                (counts[0] - self.counts[s][0]) * k_rad,
+                (counts[1] - self.counts[s][1]) * k_rad,
+            )
+            self.counts[s] = counts
             z_ref = None
             if loc_now:
-                p = self.loc[ref].measure(w.p_n(s, side, ref))
+                p = self.loc[(s, ref)].measure(w.p_n(s, side, ref))
                 z_ref = z_meas_h(p, side, self.q_h_n[ref])
             est = self.strut_f[s].update(
                 g, a, wheels, self.q_h_n[ref], gyro_n[ref], z_ref, dt, side
             )
-            if est.status.name != "UNINITIALISED" and est.status.name != "REJECTED":
+            if est.status.name not in ("UNINITIALISED", "REJECTED"):
                 self.q_h_s[s] = np.asarray(est.q_h_s)
             if s not in self.yaw_f or s not in self.q_h_s:
                 continue
@@ -220,7 +281,7 @@ class FilterBank:
             u = yaw_rate_input(self.q_h_s[s], est.omega_go_s, omega_up)
             z_hc = None
             if loc_now:
-                pc = self.loc[up].measure(w.p_n(s, Side.UPPER, up))
+                pc = self.loc[(s, up)].measure(w.p_n(s, Side.UPPER, up))
                 z_hc = z_meas_h(pc, Side.UPPER, self.q_h_n[up])
             ye = self.yaw_f[s].update(u, dt, z_ref, z_hc)
             if math.isfinite(ye.variance):
@@ -261,10 +322,12 @@ def _rms_rows(pos_sq: list[float], ang_sq: list[float]) -> dict[str, float]:
     }
 
 
-def _filter_bank(world: Any, topo: Topology, rng: np.random.Generator) -> FilterBank | None:
+def _filter_bank(
+    world: Any, topo: Topology, rng: np.random.Generator, calib_steps: int
+) -> FilterBank | None:
     """The filter bank, or None when :mod:`freesn_agent.filters` is missing or incompatible."""
     try:
-        return FilterBank(world, topo, rng)
+        return FilterBank(world, topo, rng, calib_steps=calib_steps)
     except (ImportError, TypeError, AttributeError):
         return None
 
@@ -291,7 +354,8 @@ def evaluate(
         "right_path": build_plan(topo, roots=[ROOT], weights=RIGHT_WEIGHTS),
     }
     rng = np.random.default_rng(cfg.seed)
-    bank = _filter_bank(world, topo, rng) if source in ("auto", "filters") else None
+    settle_steps = round(cfg.settle_s / cfg.dt)
+    bank = _filter_bank(world, topo, rng, settle_steps) if source in ("auto", "filters") else None
     if source == "filters" and bank is None:
         raise ConfigError("--source filters: freesn_agent.filters is not usable here")
     used = "filters" if bank is not None else "truth+noise"
@@ -301,7 +365,7 @@ def evaluate(
     }
     residual_max = [0.0]
     every = max(1, round(cfg.sample_s / cfg.dt))
-    settle = round(cfg.settle_s / cfg.dt) if bank is not None else 0
+    settle = settle_steps if bank is not None else 0
     n_samples = [0]
 
     def score(name: str, ce: ConfigurationEstimate, w: Any, est: ModuleEstimates) -> None:
@@ -331,7 +395,7 @@ def evaluate(
         n_samples[0] += 1
         residual_max[0] = max(residual_max[0], max(c.position_error_initial for c in res.cycles))
 
-    _drive(world, scenario, cfg, on_step)
+    _drive(world, scenario, cfg, on_step, hold_steps=settle)
     n = n_samples[0]
     if n == 0:
         raise ConfigError("no samples: the run is shorter than the filters' settling time")

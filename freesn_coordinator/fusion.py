@@ -179,11 +179,13 @@ def _tree_edges_bfs(g: nx.MultiDiGraph, root: NodeKey) -> list[tuple[NodeKey, No
 
 
 def _tree_edges_mst(
-    g: nx.MultiDiGraph, weights: Mapping[int, float]
+    group: set[NodeKey],
+    edges: list[tuple[NodeKey, NodeKey, int]],
+    weights: Mapping[int, float],
 ) -> list[tuple[NodeKey, NodeKey, int]]:
     ug = nx.MultiGraph()
-    ug.add_nodes_from(g.nodes)
-    for u, v, k in g.edges(keys=True):
+    ug.add_nodes_from(group)
+    for u, v, k in edges:
         ug.add_edge(u, v, key=k, w=float(weights.get(k, 1.0)))
     return [
         (u, v, k) for u, v, k in nx.minimum_spanning_edges(ug, weight="w", keys=True, data=False)
@@ -193,8 +195,12 @@ def _tree_edges_mst(
 def _group_plan(
     topology: Topology, group: set[NodeKey], root: int, weights: Mapping[int, float] | None
 ) -> GroupPlan:
-    g = topology.graph.subgraph(group)
-    tree_edges = _tree_edges_bfs(g, root) if weights is None else _tree_edges_mst(g, weights)
+    g = topology.graph  # the group is a component: a search from its root stays inside it
+    edges = [(u, v, k) for u in group for _, v, k in g.out_edges(u, keys=True)]
+    if weights is None:
+        tree_edges = _tree_edges_bfs(g, root)
+    else:
+        tree_edges = _tree_edges_mst(group, edges, weights)
     tree = nx.MultiGraph()
     tree.add_node(root)
     tree.add_edges_from(tree_edges)
@@ -215,7 +221,7 @@ def _group_plan(
     if len(vertices) != len(group):
         raise TopologyError("spanning tree does not reach the whole group")  # pragma: no cover
     n_tree = len(struts)
-    for sid in sorted(k for _, _, k in g.edges(keys=True) if k not in sidx):
+    for sid in sorted(k for _, _, k in edges if k not in sidx):
         sidx[sid] = len(struts)
         struts.append(sid)
     n_v, n_s = len(vertices), len(struts)
