@@ -89,6 +89,10 @@ class NodeCore:
         self.decode_unknown = decode_unknown
         self.heartbeat_interval = heartbeat_interval
         self.tracks: dict[int, TrackState] = {}
+        self._recent: list[tuple[float, TrackState]] = []  # vanished tracks, for re-linking
+        self.relink_s = 5.0
+        self.relink_angle = math.radians(10.0)
+        self.relinked = 0
         self.health = NodeHealth()
         self.sites = grid().sites
         self.q_h_n: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
@@ -146,9 +150,11 @@ class NodeCore:
         events = self.tracker.update(now, det)
         for ev in events:
             if ev.kind == "vanish":
-                self.tracks.pop(ev.track_id, None)
+                gone = self.tracks.pop(ev.track_id, None)
+                if gone is not None:
+                    self._recent.append((now, gone))
             elif ev.kind == "appear":
-                self.tracks[ev.track_id] = TrackState(ev.track_id, ev.p_n, ev.score)
+                self.tracks[ev.track_id] = self._reappear(now, ev.track_id, ev.p_n, ev.score)
         live = {t.track_id: t for t in self.tracker.tracks}
         mags = np.linalg.norm(readings, axis=1)
         for tid, ts in list(self.tracks.items()):
@@ -161,6 +167,23 @@ class NodeCore:
             if ts.decoder is not None:
                 self._feed(now, ts, mags)
         self._report(now)
+
+    def _reappear(self, now: float, track_id: int, p_n: F64, score: float) -> TrackState:
+        """A new track where one vanished less than ``relink_s`` ago (a localizer dropout longer
+        than the tracker's patience) inherits its identity and its running decoder."""
+        self._recent = [(t, ts) for t, ts in self._recent if now - t <= self.relink_s]
+        best, best_ang = None, self.relink_angle
+        for k, (_t, old) in enumerate(self._recent):
+            ang = math.acos(max(-1.0, min(1.0, float(old.p_n @ p_n))))
+            if ang < best_ang:
+                best, best_ang = k, ang
+        ts = TrackState(track_id, p_n, score)
+        if best is not None:
+            old = self._recent.pop(best)[1]
+            ts.strut_id, ts.side, ts.source = old.strut_id, old.side, old.source
+            ts.decoder, ts.sensor = old.decoder, old.sensor
+            self.relinked += 1
+        return ts
 
     def _feed(self, now: float, ts: TrackState, mags: F64) -> None:
         """Nearest sensor to the tracked array (Sec. III-C), its |B| into the track's decoder."""

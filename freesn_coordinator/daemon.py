@@ -91,6 +91,9 @@ class CoordinatorCore:
         self._cmd_id = 1
         self.events: list[tuple[float, str]] = []
         self.identified_at: dict[tuple[int, Side], float] = {}
+        #: connectors whose track vanished: (node, track, time); dropped after ``leave_grace`` s
+        self._leaving: dict[tuple[int, Side], tuple[int, int, float]] = {}
+        self.leave_grace = 2.0
         self.outbox: list[Out] = []
 
     # ------------------------------------------------------------------ helpers
@@ -106,7 +109,11 @@ class CoordinatorCore:
         self, now: float, sid: int, side: Side, node: int, track: int, source: pm.EdgeSource
     ) -> None:
         cur = self.topology.attachment(sid, side) if self.topology.has_strut(sid) else None
+        self._leaving.pop((sid, side), None)
         if cur == node:
+            e = self.edges.get((sid, side))
+            if e is not None:
+                e.track_id = track  # the node re-linked it to a new track
             return
         try:
             if cur is not None:
@@ -210,10 +217,8 @@ class CoordinatorCore:
             if old.strut_id is not None and old.side is not None:
                 e = self.edges.get((old.strut_id, old.side))
                 if e is not None and e.node == node and e.track_id == tid:
-                    del self.edges[(old.strut_id, old.side)]
-                    with contextlib.suppress(TopologyError):
-                        self.topology.disconnect(old.strut_id, old.side)
-                    self._log(now, f"strut {old.strut_id} {old.side.name} left node {node}")
+                    # leave only if no track takes the identity over within the grace time
+                    self._leaving[(old.strut_id, old.side)] = (node, tid, now)
             self.identifier.resolved(node, tid)
         for t in rep.tracks:
             nv.tracks[t.track_id] = t
@@ -295,6 +300,16 @@ class CoordinatorCore:
 
     # ------------------------------------------------------------------ periodic
     def tick(self, now: float) -> None:
+        for (sid, side), (node, tid, t) in list(self._leaving.items()):
+            if now - t < self.leave_grace:
+                continue
+            del self._leaving[(sid, side)]
+            e = self.edges.get((sid, side))
+            if e is not None and e.node == node and e.track_id == tid:
+                del self.edges[(sid, side)]
+                with contextlib.suppress(TopologyError):
+                    self.topology.disconnect(sid, side)
+                self._log(now, f"strut {sid} {side.name} left node {node}")
         for m in self.registry.expire(now):
             self._log(now, f"{m} down (no datagram for {self.registry.timeout} s)")
             if m.kind == pm.ModuleKind.NODE:

@@ -77,12 +77,19 @@ class World:
 
 
 class Loc:
-    """Stand-in localizer: the true directions of the connectors on this node."""
+    """Stand-in localizer: the true directions of the connectors on this node; with
+    ``dropout=(period, length)`` it misses every detection for ``length`` s every ``period`` s
+    (longer than the tracker's patience: tracks vanish and come back with new ids)."""
 
-    def __init__(self) -> None:
+    def __init__(self, dropout: tuple[float, float] | None = None) -> None:
         self.p: list[np.ndarray] = []
+        self.dropout = dropout
+        self.t = 0.0
 
     def locate(self, readings: np.ndarray, dead: np.ndarray) -> Detections:
+        self.t += 0.05
+        if self.dropout is not None and self.t % self.dropout[0] < self.dropout[1]:
+            return Detections(np.zeros((0, 3)), np.zeros(0), np.zeros(0, dtype=np.int64))
         p = np.array(self.p).reshape(-1, 3)
         return Detections(p, np.ones(len(p)), np.zeros(len(p), dtype=np.int64))
 
@@ -113,9 +120,9 @@ class Net:
                         cores[src].on_message(now, t, ack)  # type: ignore[attr-defined]
 
 
-def _setup(rng: np.random.Generator):
+def _setup(rng: np.random.Generator, dropout: tuple[float, float] | None = None):
     world = World(rng)
-    locs = {0: Loc(), 1: Loc()}
+    locs = {0: Loc(dropout), 1: Loc()}
     nodes = {n: NodeCore(n, locs[n], FMT) for n in (0, 1)}
     struts = {s: StrutCore(s, FMT) for s in (5, 7, 9)}
     coord = CoordinatorCore()
@@ -214,3 +221,19 @@ def test_identification_with_loss_then_recovery_and_liveness(rng: np.random.Gene
     edges = [e for s in snap for e in s.edges]
     assert {e.strut_id for e in edges} == {5, 7, 9}
     assert math.isfinite(now)
+
+
+def test_identification_survives_localizer_dropouts(rng: np.random.Generator) -> None:
+    """Node 0 loses all detections for 1.2 s every 4 s: its tracks vanish and reappear with new
+    ids; the node re-links identity and decoder, the coordinator keeps the edges."""
+    world, locs, nodes, struts, coord, cores = _setup(rng, dropout=(4.0, 1.2))
+    net = Net(rng, loss=0.1)
+    now = 0.0
+    while now < 60.0 and _edges(coord) != TRUTH:
+        now = _run(world, locs, nodes, struts, coord, cores, net, now, now + 0.5)
+    assert _edges(coord) == TRUTH, _edges(coord)
+    assert nodes[0].relinked > 0
+    # stays identified through further dropouts
+    for _ in range(20):
+        now = _run(world, locs, nodes, struts, coord, cores, net, now, now + 0.5)
+        assert _edges(coord) == TRUTH
