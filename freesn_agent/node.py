@@ -89,6 +89,7 @@ class NodeCore:
         self.decode_unknown = decode_unknown
         self.heartbeat_interval = heartbeat_interval
         self.tracks: dict[int, TrackState] = {}
+        self.sensor_ok = (1 << 42) - 1  # bit m: magnetometer m answered in the last frame
         self._recent: list[tuple[float, TrackState]] = []  # vanished tracks, for re-linking
         self.relink_s = 5.0
         self.relink_angle = math.radians(10.0)
@@ -138,6 +139,7 @@ class NodeCore:
         """One 42-sensor frame (T, sensor frames; NaN rows = failed sensors)."""
         dead = np.asarray(~np.isfinite(b_m).all(axis=1), dtype=bool)
         self.health.bad_sensors = int(dead.sum())
+        self.sensor_ok = sum(1 << int(k) for k in np.flatnonzero(~dead))
         if dead.any():
             self.health.faults |= int(pm.Fault.SENSOR)
         readings = np.where(dead[:, None], 0.0, b_m)
@@ -252,12 +254,11 @@ class NodeCore:
                     ts.decoder is not None,
                 )
             )
-        ok = 0
         return pm.NodeReport(
             stamp_ns=int(now * 1e9),
             q_h_n=self.q_h_n,
             omega_n=(float(self.omega_n[0]), float(self.omega_n[1]), float(self.omega_n[2])),
-            sensor_ok=ok if self.health.bad_sensors else (1 << 42) - 1,
+            sensor_ok=self.sensor_ok,
             tracks=tuple(tracks),
         )
 
