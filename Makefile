@@ -32,7 +32,12 @@ lint: $(STAMP_ALL)
 	$(BIN)/ruff format --check .
 	$(BIN)/mypy protocol freesn_agent freesn_coordinator freesn_sim
 
-bench: $(STAMP_ALL)
+# Benchmarks also install the `bench` extra (GTSAM, the fusion anchor).
+$(VENV)/.stamp-bench: $(STAMP_ALL)
+	$(BIN)/pip install --quiet -e '.[sim,train,dev,hw,bench]'
+	touch $@
+
+bench: $(VENV)/.stamp-bench
 	$(BIN)/python -m bench
 
 clean:
