@@ -79,20 +79,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="coarse response tables (1/3 deg, 0.5-2 mm): fast smoke tests, ~1e-2 error",
     )
     d.add_argument("--out", required=True, help="output .npz file")
-    d.set_defaults(_run=run_dataset)
+    d.set_defaults(_sim_action=run_dataset)
     s = sub.add_parser("describe", help="what the sensors see with a strut touching the node")
     s.add_argument("--json", action="store_true", help="print one JSON object")
-    s.set_defaults(_run=run_describe)
-    p.set_defaults(_run=lambda _a: _usage(p))
+    s.set_defaults(_sim_action=run_describe)
+    _PARSER["sim"] = p
 
 
-def _usage(p: argparse.ArgumentParser) -> int:
-    p.print_help(sys.stderr)
-    return 2
+_PARSER: dict[str, argparse.ArgumentParser] = {}
 
 
 def run(args: argparse.Namespace) -> int:
-    return int(args._run(args))
+    action = getattr(args, "_sim_action", None)
+    if action is None:  # ``freesn sim`` without an action
+        p = _PARSER.get("sim")
+        if p is not None:
+            p.print_help(sys.stderr)
+        return 2
+    return int(action(args))
 
 
 def coarse_grid() -> Any:

@@ -237,6 +237,7 @@ def test_cli_dataset_and_describe(tmp_path: Path, capsys: pytest.CaptureFixture[
         )
         == 2
     )
+    assert main(["sim"]) == 2  # no action: usage
     capsys.readouterr()
     assert main(["sim", "describe", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
