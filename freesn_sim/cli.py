@@ -82,6 +82,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     d.set_defaults(_sim_action=run_dataset)
     s = sub.add_parser("describe", help="what the sensors see with a strut touching the node")
     s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument(
+        "--l-max", type=int, default=None, help="shell model multipole order (default: 160)"
+    )
     s.set_defaults(_sim_action=run_describe)
     _PARSER["sim"] = p
 
@@ -141,7 +144,9 @@ def run_dataset(args: argparse.Namespace) -> int:
     return 0
 
 
-def describe(heights_mm: tuple[float, ...] = (0.0, 2.0, 5.0, 10.0)) -> dict[str, Any]:
+def describe(
+    heights_mm: tuple[float, ...] = (0.0, 2.0, 5.0, 10.0), l_max: int | None = None
+) -> dict[str, Any]:
     """What the sensors see from one nominal array (earth's field off), by placement.
 
     Placements: centred over sensor site 0 (an icosahedron vertex) and over the centroid of a
@@ -151,10 +156,12 @@ def describe(heights_mm: tuple[float, ...] = (0.0, 2.0, 5.0, 10.0)) -> dict[str,
     """
     from .field import ArrayPose, NodeFieldModel
     from .sensors import SensorParams, mlx_code_range, mlx_lsb
+    from .shell import ShellModel, ShellParams
 
     g = grid()
     free = NodeFieldModel(shell=False, earth_field_w=(0.0, 0.0, 0.0))
-    shell = NodeFieldModel(shell=True, earth_field_w=(0.0, 0.0, 0.0))
+    sm = ShellModel() if l_max is None else ShellModel(ShellParams(l_max=l_max))
+    shell = NodeFieldModel(shell=sm, earth_field_w=(0.0, 0.0, 0.0))
     assert shell.shell is not None
     centre_tri = int(np.flatnonzero(g.types == 1)[0])
     cen = g.sites[g.triangles[centre_tri]].sum(axis=0)
@@ -204,7 +211,9 @@ def describe(heights_mm: tuple[float, ...] = (0.0, 2.0, 5.0, 10.0)) -> dict[str,
 
 
 def run_describe(args: argparse.Namespace) -> int:
-    s = describe()
+    if args.l_max is not None and args.l_max < 8:
+        raise ConfigError(f"--l-max must be ≥ 8, got {args.l_max}")
+    s = describe(l_max=args.l_max)
     if args.json:
         print(json.dumps(s, indent=2))
         return 0

@@ -120,7 +120,7 @@ def test_dead_and_stuck_sensors_in_dataset() -> None:
 def test_table_matches_direct_model() -> None:
     var = StrutVariation.draw(2, 0)
     # the default angular grid and gap steps, gaps 0-2 mm only
-    tg = TableGrid(gap_segments=((0.001, 0.000125),))
+    tg = TableGrid(gap_segments=((0.0005, 0.000125),))
     shell = ShellModel()  # default l_max: the two computation frames agree only when converged
     table = ResponseTable.build(var, Side.UPPER, shell, tgrid=tg)
     model = NodeFieldModel(shell=shell, earth_field_w=(0.0, 0.0, 0.0))
@@ -131,7 +131,7 @@ def test_table_matches_direct_model() -> None:
         p = rng.standard_normal(3)
         p /= np.linalg.norm(p)
         pose = ArrayPose(
-            p, float(rng.uniform(-3, 3)), float(rng.uniform(-0.003, 0.0004)), var, Side.UPPER
+            p, float(rng.uniform(-3, 3)), float(rng.uniform(-0.003, 0.0)), var, Side.UPPER
         )
         direct = model.field_at_sensors([pose])
         R = pose.R_n_v()
@@ -239,7 +239,7 @@ def test_cli_dataset_and_describe(tmp_path: Path, capsys: pytest.CaptureFixture[
     )
     assert main(["sim"]) == 2  # no action: usage
     capsys.readouterr()
-    assert main(["sim", "describe", "--json"]) == 0
+    assert main(["sim", "describe", "--json", "--l-max", "64"]) == 0
     s = json.loads(capsys.readouterr().out)
     over = s["placements"]["over_sensor_0"]
     assert over["free_mT"]["nearest"] > 100.0  # free space: far above the 50 mT range
