@@ -39,11 +39,12 @@ Numerics: ``B_r`` is sampled on a Gauss–Legendre × uniform-longitude grid of 
 (``l_max + 1`` latitudes × ``2 l_max + 2`` longitudes) in a *computation frame* C, transformed
 with an FFT in longitude and a Legendre quadrature in latitude (orthonormal associated Legendre
 functions from scipy).  At the sensor radius order l is damped by (r_s/a)^(l−1) = 0.895^(l−1), so
-truncation alone would leave ≈ 2e-8 of the highest order at l_max 160.  At contact the saturated field converges more slowly than that because the surface function has
-sub-mm structure that aliases on the quadrature grid; the error shows as a dependence on the
-computation frame: nearest sensor at contact 38.34–38.69 mT over four frames at l_max 128, within
-47 µT (0.12 %) at 160 (the default) and 7 µT at 200.  The μ = 1 model equals magpylib to ≈ 1e-8 T
-because the free-space part is kept exact (see :meth:`ShellModel.correction_coefficients`).
+truncation alone would leave ≈ 2e-8 of the highest order at l_max 160.  At contact the saturated
+field converges more slowly because the surface function has sub-mm structure that aliases on
+the quadrature grid; the error shows as a dependence on the computation frame: the nearest
+sensor at contact reads 38.34–38.69 mT over four frames at l_max 128, within 47 µT (0.12 %) at
+160 (the default) and within 7 µT at 200.  The μ = 1 model equals magpylib to ≈ 1e-8 T because
+the free-space part is kept exact (see :meth:`ShellModel.correction_coefficients`).
 """
 
 from __future__ import annotations
