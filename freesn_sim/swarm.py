@@ -143,6 +143,14 @@ class SwarmWorldPort:
         self.field_seconds = 0.0
         self._imu_t: dict[tuple[str, int], float] = {}
         self.sites = grid().sites
+        # the cache is invalid when the field or shell model (code or parameters) changes
+        from . import field as _field
+        from . import shell as _shell
+
+        h = hashlib.sha256(repr(self.field.shell.params if self.field.shell else None).encode())
+        for mod in (_field, _shell):
+            h.update(Path(mod.__file__ or "").read_bytes())
+        self.model_version = h.hexdigest()[:16]
 
     # ---------------------------------------------------------------- field
     def _signature(self, node: int) -> tuple[Any, ...]:
@@ -162,7 +170,16 @@ class SwarmWorldPort:
         conns = list(w.connectors_on(node))
         h_rest = np.array([a.magnet_height for a in arrays])
         key = hashlib.sha256(
-            repr((sig, tuple(h_rest.round(6)), self.swing, self.l_max, self.key_extra)).encode()
+            repr(
+                (
+                    sig,
+                    tuple(h_rest.round(6)),
+                    self.swing,
+                    self.l_max,
+                    self.key_extra,
+                    self.model_version,
+                )
+            ).encode()
         ).hexdigest()[:24]
         path = self.cache_dir / f"node-{node}-{key}.npz" if self.cache_dir else None
         if path is not None and path.is_file():
