@@ -7,10 +7,15 @@ Network (:class:`LocalizerNet`, seven weight layers, width 64 by default):
 
 1. per-triangle embedding ``Linear(14 → w)`` + ReLU
 2.–5. four graph-convolution layers over the 80-triangle graph, each
-   ``h ← ReLU([h, Â_e h, Â_v h] W + b) + h`` where ``Â_e`` is the symmetrically normalised
-   edge adjacency with self loops, ``D^{-1/2}(A_e + I)D^{-1/2}`` (Kipf & Welling), and ``Â_v``
-   the row-normalised *vertex* adjacency (triangles sharing a sensor).  Separate weights for the
-   self, edge and vertex terms keep the layer from blurring a triangle's own readings.
+   ``h ← ReLU([h, P_1 h, P_2 h, P_3 h, Â_v h] W + b) + h`` where ``P_v`` picks the edge
+   neighbour across the edge opposite vertex v (``grid().adjacency_edge``; a one-hot 80×80
+   matrix, so the layer is a plain MatMul in ONNX) and ``Â_v`` is the row-normalised *vertex*
+   adjacency (triangles sharing a sensor).  Keeping the three edge neighbours apart, in the
+   triangle's own vertex order, rather than averaging them as a Kipf–Welling GCN does, keeps the
+   direction in which the field grows — which is what locates the centre inside T_k.  In our
+   runs the ordered variant reached 0.89° validation RMS (30k samples × 12 epochs) against 1.48°
+   for the averaging one (16k × 10; not a controlled comparison).  ``aggregation="mean"`` is the
+   averaging variant, ``[h, Â_e h, Â_v h]`` with ``Â_e = D^{-1/2}(A_e + I)D^{-1/2}``.
 6. ``Linear(w → w)`` + ReLU, 7. ``Linear(w → 4)``: per triangle C_k = sigmoid(·) and the SAC
    μ_k = 1/3 + z − mean(z), which sums to 1 exactly (Eq. 1) and may go slightly negative so that a
    triangle next to the one holding the centre can still point at it (see *labels*).
@@ -67,10 +72,11 @@ class TrainConfig:
 
     epochs: int = 30
     batch: int = 128
-    lr: float = 3e-3
+    lr: float = 2e-3
     lr_final_ratio: float = 0.02
     width: int = 64
     gcn_layers: int = 4
+    aggregation: str = "ordered"
     lambda_coord: float = 20.0
     lambda_nomag: float = 0.5
     border_margin_deg: float = 2.0
@@ -97,36 +103,49 @@ def _adjacency() -> tuple[F64, F64]:
 
 
 class GraphConv(nn.Module):
-    """``h ← ReLU([h, Â_e h, Â_v h] W + b) + h`` (residual)."""
+    """``h ← ReLU([h, A_1 h, …, A_n h] W + b) + h`` (residual) for fixed 80×80 operators A_i."""
 
-    def __init__(self, width: int) -> None:
+    def __init__(self, width: int, n_ops: int) -> None:
         super().__init__()
-        self.lin = nn.Linear(3 * width, width)
+        self.lin = nn.Linear((n_ops + 1) * width, width)
 
-    def forward(self, h: torch.Tensor, ae: torch.Tensor, av: torch.Tensor) -> torch.Tensor:
-        z = torch.cat([h, torch.matmul(ae, h), torch.matmul(av, h)], dim=-1)
+    def forward(self, h: torch.Tensor, ops: torch.Tensor) -> torch.Tensor:
+        z = torch.cat([h] + [torch.matmul(ops[i], h) for i in range(ops.shape[0])], dim=-1)
         return torch.relu(self.lin(z)) + h
+
+
+def graph_operators(aggregation: str) -> F64:
+    """``(n, 80, 80)`` operators of :class:`GraphConv`: ``"ordered"`` → P_1, P_2, P_3, Â_v;
+    ``"mean"`` → Â_e, Â_v (module docstring)."""
+    ae, av = _adjacency()
+    if aggregation == "mean":
+        return np.stack([ae, av])
+    if aggregation != "ordered":
+        raise ValueError(f"aggregation must be 'ordered' or 'mean', got {aggregation!r}")
+    nb = grid().adjacency_edge
+    p = np.zeros((3, N_TRIANGLES, N_TRIANGLES))
+    for v in range(3):
+        p[v, np.arange(N_TRIANGLES), nb[:, v]] = 1.0
+    return np.concatenate([p, av[None]])
 
 
 class LocalizerNet(nn.Module):
     """Features ``(B, 80, 14)`` → ``(B, 80, 4)`` = ``[C_k, μ_k1, μ_k2, μ_k3]``."""
 
-    def __init__(self, width: int = 64, gcn_layers: int = 4) -> None:
+    def __init__(self, width: int = 64, gcn_layers: int = 4, aggregation: str = "ordered") -> None:
         super().__init__()
-        ae, av = _adjacency()
-        self.ae: torch.Tensor
-        self.av: torch.Tensor
-        self.register_buffer("ae", torch.tensor(ae, dtype=torch.float32))
-        self.register_buffer("av", torch.tensor(av, dtype=torch.float32))
+        ops = graph_operators(aggregation)
+        self.ops: torch.Tensor
+        self.register_buffer("ops", torch.tensor(ops, dtype=torch.float32))
         self.embed = nn.Linear(N_FEATURES, width)
-        self.gcn = nn.ModuleList([GraphConv(width) for _ in range(gcn_layers)])
+        self.gcn = nn.ModuleList([GraphConv(width, len(ops)) for _ in range(gcn_layers)])
         self.mlp = nn.Linear(width, width)
         self.head = nn.Linear(width, 4)
 
     def logits(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = torch.relu(self.embed(x))
         for layer in self.gcn:
-            h = layer(h, self.ae, self.av)
+            h = layer(h, self.ops)
         o = self.head(torch.relu(self.mlp(h)))
         z = o[..., 1:]
         mu = z - z.mean(dim=-1, keepdim=True) + 1.0 / 3.0
@@ -363,7 +382,7 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
     mu_all = torch.tensor(mu_np, dtype=torch.float32)
     wc_all = torch.tensor(wc_np, dtype=torch.float32)
 
-    net = LocalizerNet(cfg.width, cfg.gcn_layers)
+    net = LocalizerNet(cfg.width, cfg.gcn_layers, cfg.aggregation)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     n_tr = len(tr)
     steps_per_epoch = max(1, math.ceil(n_tr / cfg.batch))
@@ -451,7 +470,7 @@ def export_onnx(res: TrainResult, path: str | Path, extra_meta: dict[str, Any]) 
         "output": "(B, 80, 4): [C_k sigmoid, mu_k1, mu_k2, mu_k3 (sum 1)]",
         "opset": OPSET,
         "architecture": {
-            "kind": "gcn-edge+vertex-adjacency",
+            "kind": f"gcn-{res.config.aggregation}-edge+vertex-adjacency",
             "width": res.config.width,
             "gcn_layers": res.config.gcn_layers,
             "weight_layers": res.config.gcn_layers + 3,

@@ -29,8 +29,8 @@ TRAIN_STRUTS = tuple(range(8))
 TRAIN_VARIATION_SEED = 0
 #: simulated nodes (per-sensor offset/gain/misalignment draws) the training samples share
 TRAIN_NODES = 8
-DEFAULT_SAMPLES = 16_000
-DEFAULT_EPOCHS = 10
+DEFAULT_SAMPLES = 30_000
+DEFAULT_EPOCHS = 12
 DEFAULT_SEED = 0
 
 
@@ -42,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="models/localizer.onnx", help="ONNX file to write")
     p.add_argument("--data", default=None, help="train on this data file (.npz) instead")
     p.add_argument("--width", type=int, default=48, help="hidden width")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: the CPU is shared)")
     p.add_argument(
         "--multi-share",
         type=float,
