@@ -60,9 +60,12 @@ F64 = NDArray[np.float64]
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", default=None, help="ONNX model (default: the shipped one)")
-    p.add_argument("--samples", type=int, default=400, help="frames per case for the localizer")
+    p.add_argument("--samples", type=int, default=300, help="frames per case for the localizer")
     p.add_argument(
-        "--baseline-frames", type=int, default=12, help="frames per case for the LM baselines"
+        "--baseline-frames",
+        type=int,
+        default=8,
+        help="frames per case for the LM baselines (a quarter of it for 10+ arrays)",
     )
     p.add_argument("--arrays", default="1,2,5,12", help="comma-separated array counts")
     p.add_argument("--seed", type=int, default=EVAL_SEED)
@@ -371,7 +374,8 @@ def run_case(
         "samples": len(d),
         "localizer_ms_per_frame_batch": round(1e3 * net_s / len(d), 4),
     }
-    nb = min(baseline_frames, len(d))
+    # the LM fits of 10+ arrays take ~50 s a frame: a quarter of the frames there
+    nb = min(baseline_frames if n_arrays < 10 else max(1, baseline_frames // 4), len(d))
     if nb and tm is not None:
         dip, orc, crl = [], [], []
         t0 = time.perf_counter()
@@ -401,8 +405,8 @@ def run_case(
 
 def evaluate(
     model: str | None = None,
-    samples: int = 400,
-    baseline_frames: int = 12,
+    samples: int = 300,
+    baseline_frames: int = 8,
     arrays: tuple[int, ...] = ARRAY_COUNTS,
     seed: int = EVAL_SEED,
     log: Any = None,

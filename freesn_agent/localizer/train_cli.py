@@ -4,8 +4,14 @@
     freesn train localizer --data recorded.npz --epochs 300 --out my_localizer.onnx
 
 Defaults reproduce the shipped ``models/localizer.onnx`` (its metadata records the command).
-Simulated training data are single-array samples (as the paper, Sec. III-B) from the training
-struts ``TRAIN_STRUTS`` of variation population ``seed``; the evaluation
+Simulated training data come from the training struts ``TRAIN_STRUTS`` of variation population
+``TRAIN_VARIATION_SEED``.  **Deviation from the paper** (Sec. III-B trains on single-array data
+only): the shipped model is trained with half of the samples holding 2, 3 or 5 arrays
+(``--multi-share 0.5``).  On this simulator a single-array model does not carry over to several
+arrays (other arrays' fields reach into the GCN's receptive field): on the same evaluation
+frames the single-array model (``--multi-share 0``, 30k × 12 epochs) scored 0.79° / F1 1.0 for
+one array but 2.7° / F1 0.95 for two, 6.0° / F1 0.63 for five and F1 0.01 for twelve; the mixed
+model 0.84° / 1.0, 1.0° / 0.999, 1.27° / 0.989 and 1.94° / 0.959.  The evaluation
 (``freesn eval localizer``) uses other strut ids and another population.  torch is imported only
 when this command runs (the ``train`` extra).
 """
@@ -32,6 +38,7 @@ TRAIN_NODES = 8
 DEFAULT_SAMPLES = 30_000
 DEFAULT_EPOCHS = 12
 DEFAULT_SEED = 0
+DEFAULT_MULTI_SHARE = 0.5
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -46,8 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--multi-share",
         type=float,
-        default=0.0,
-        help="share of simulated samples with 2-5 arrays (0 = single-array, as the paper)",
+        default=DEFAULT_MULTI_SHARE,
+        help="share of simulated samples with 2, 3 or 5 arrays (0 = single-array, as the paper; "
+        "the shipped model uses 0.5, see the module docstring)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
