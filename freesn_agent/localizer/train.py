@@ -25,6 +25,12 @@ summed over triangles, averaged over the batch; ``λ_coord = 20`` (an SAC error 
 must still dominate a converged existence term), ``λ_nomag = 0.5`` (79 of 80 triangles are empty;
 as YOLO, of which Eq. 6 is the form, down-weights them).
 
+Existence term: the shipped model uses cross-entropy, ``−log C`` for 1^mag and ``−log(1 − C)``
+for 1^nomag with the same λ weights, instead of Eq. 6's squared error (``existence_loss="mse"``
+keeps Eq. 6 literally).  With the squared error on a sigmoid, C stayed at 0.6–0.8 for the right
+triangle after 15 epochs in our runs — below the 0.9 threshold — while cross-entropy passed it
+within a few epochs.  This is a deviation from the paper.
+
 Labels: 1^mag is the triangle holding the array centre (``grid().locate``) **and** any triangle the
 centre lies within ``border_margin`` (2°) of, with μ̂ the SAC of the centre w.r.t. that triangle
 (Eq. 1, slightly negative outside).  This is a deviation from the paper's single-triangle label:
