@@ -22,7 +22,7 @@ $(STAMP_ALL): pyproject.toml | $(BIN)/python
 	touch $@ $(STAMP_RUN)
 
 demo: $(STAMP_RUN)
-	$(BIN)/freesn describe
+	$(BIN)/freesn swarm --scenario fig9
 
 test: $(STAMP_ALL)
 	$(BIN)/python -m pytest
