@@ -197,9 +197,17 @@ class Endpoint(asyncio.DatagramProtocol):
         self._timer = self._loop.call_later(max(0.0, t - self.clock()), self._on_timer)
 
     def _on_timer(self) -> None:
+        # asyncio runs a handle up to its clock resolution early, and ``call_later``'s
+        # ``now + (t - now)`` can round below ``t``: fire the link at the deadline it asked for,
+        # or a due-but-not-yet-due deadline re-arms at zero delay forever (a livelock on a
+        # virtual clock, a busy spin on a real one).
+        due = self._timer_at
         self._timer = None
         self._timer_at = None
-        self._deliver(self.link.handle_timer(self.clock()))
+        now = self.clock()
+        if due is not None and due > now:
+            now = due
+        self._deliver(self.link.handle_timer(now))
         self._service()
 
 

@@ -394,7 +394,10 @@ class Link:
             for peer in self._peers.values():
                 if not peer.alive:
                     continue
-                if now - peer.last_seen >= cfg.peer_timeout_s:
+                # the same expression as the deadline below: ``now - last_seen >= timeout``
+                # can be False while ``last_seen + timeout <= now`` (rounding), which would
+                # re-arm the timer at ``now`` forever
+                if now >= peer.last_seen + cfg.peer_timeout_s:
                     peer.alive = False
                     self.stats.peers_down += 1
                     events.append(PeerDown(peer.module, peer.last_seen))

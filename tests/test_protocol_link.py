@@ -499,3 +499,20 @@ def test_decoder_raises_only_protocol_errors(idx: int, data: st.DataObject) -> N
         return
     with contextlib.suppress(ProtocolError):  # anything else fails the test
         decode_payload(mtype, payload)
+
+
+def test_liveness_deadline_is_consumed_when_rounding_bites() -> None:
+    """``last_seen + timeout`` can equal ``now`` while ``now - last_seen < timeout`` in floats;
+    firing at that deadline must take the peer down, not re-arm the same deadline (which
+    livelocked the virtual-time swarm loop)."""
+    last = 15.774467022710263
+    assert (last + 2.0) - last < 2.0  # the rounding case itself
+    c, s = pair(peer_timeout_s=2.0)
+    s.send(HELLO, CA, C0)
+    deliver(s, c, SA, last)
+    due = c.next_timer()
+    assert due is not None and due <= last + 2.0
+    evs = c.handle_timer(last + 2.0)
+    assert [type(e) for e in evs] == [PeerDown]
+    nt = c.next_timer()
+    assert nt is None or nt > last + 2.0
