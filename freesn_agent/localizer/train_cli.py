@@ -1,6 +1,6 @@
 """``freesn train localizer``: simulate (or load) data, train the GCN, validate, export ONNX.
 
-    freesn train localizer --samples 40000 --epochs 30 --seed 0 --out models/localizer.onnx
+    freesn train localizer --samples 60000 --epochs 20 --seed 0 --out models/localizer.onnx
     freesn train localizer --data recorded.npz --epochs 300 --out my_localizer.onnx
 
 Defaults reproduce the shipped ``models/localizer.onnx`` (its metadata records the command).
@@ -11,7 +11,9 @@ only): the shipped model is trained with half of the samples holding 2, 3 or 5 a
 arrays (other arrays' fields reach into the GCN's receptive field): on the same evaluation
 frames the single-array model (``--multi-share 0``, 30k × 12 epochs) scored 0.79° / F1 1.0 for
 one array but 2.7° / F1 0.95 for two, 6.0° / F1 0.63 for five and F1 0.01 for twelve; the mixed
-model 0.84° / 1.0, 1.0° / 0.999, 1.27° / 0.989 and 1.94° / 0.959.  The evaluation
+model at 30k × 12 0.84° / 1.0, 1.0° / 0.999, 1.27° / 0.989 and 1.94° / 0.959, and the shipped
+mixed model (the defaults, 60k × 20 epochs) 0.55° / 1.0, 0.66° / 1.0, 0.87° / 0.996 and
+1.57° / 0.984 (300 frames per case, no dead sensors).  The evaluation
 (``freesn eval localizer``) uses other strut ids and another population.  torch is imported only
 when this command runs (the ``train`` extra).
 """
@@ -35,8 +37,8 @@ TRAIN_STRUTS = tuple(range(8))
 TRAIN_VARIATION_SEED = 0
 #: simulated nodes (per-sensor offset/gain/misalignment draws) the training samples share
 TRAIN_NODES = 8
-DEFAULT_SAMPLES = 30_000
-DEFAULT_EPOCHS = 12
+DEFAULT_SAMPLES = 60_000
+DEFAULT_EPOCHS = 20
 DEFAULT_SEED = 0
 DEFAULT_MULTI_SHARE = 0.5
 
