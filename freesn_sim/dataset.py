@@ -43,7 +43,7 @@ from freesn_agent.quat import random as random_quat
 from freesn_agent.quat import to_matrix
 from freesn_agent.spec import SPEC, ModuleSpec
 
-from .field import EARTH_FIELD_W, ArrayPose, NodeFieldModel, free_field
+from .field import EARTH_FIELD_W, ArrayPose, NodeFieldModel, free_field, resolve_shell
 from .sensors import DEFAULT_PARAMS, Mlx90393Array, SensorParams
 from .shell import ShellModel
 from .variation import StrutVariation
@@ -521,12 +521,7 @@ class TableFieldModel:
         tgrid: TableGrid | None = None,
     ) -> None:
         self.spec = spec
-        if shell is True:
-            self.shell: ShellModel | None = ShellModel(spec=spec)
-        elif shell is False:
-            self.shell = None
-        else:
-            self.shell = shell
+        self.shell = resolve_shell(shell, spec)
         self.earth_field_w = np.asarray(earth_field_w, dtype=np.float64).reshape(3)
         self.tgrid = tgrid or TableGrid()
         self._t1 = float(self.shell.T[1]) if self.shell is not None else 1.0

@@ -135,6 +135,16 @@ def free_field(arrays: Sequence[ArrayPose], points_n: ArrayLike, spec: ModuleSpe
     return out
 
 
+def resolve_shell(shell: bool | ShellModel, spec: ModuleSpec = SPEC) -> ShellModel | None:
+    """The shell model a ``shell`` argument asks for: ``True`` the default model, ``False`` none
+    (free space), or the given :class:`ShellModel`."""
+    if shell is True:
+        return ShellModel(spec=spec)
+    if shell is False:
+        return None
+    return shell
+
+
 def sensor_points(spec: ModuleSpec = SPEC) -> F64:
     """Sensor positions ``(42, 3)`` (m, node frame): the grid sites at the sensor radius."""
     out: F64 = grid().sites * spec.sensor_radius
@@ -156,12 +166,7 @@ class NodeFieldModel:
         earth_field_w: ArrayLike = EARTH_FIELD_W,
     ) -> None:
         self.spec = spec
-        if shell is True:
-            self.shell: ShellModel | None = ShellModel(spec=spec)
-        elif shell is False:
-            self.shell = None
-        else:
-            self.shell = shell
+        self.shell = resolve_shell(shell, spec)
         self.earth_field_w = np.asarray(earth_field_w, dtype=np.float64).reshape(3)
         self._sensors = sensor_points(spec)
 
