@@ -21,7 +21,7 @@ recover the topology from reports alone.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,7 @@ from protocol import messages as pm
 
 from .filters.node import NodeFilter, tilt_quat
 from .grid import grid
+from .health import ModuleHealth
 from .identify import DEFAULT_FORMAT, BitDecoder, BitFrameFormat
 from .ids import Side
 from .localizer.tracker import Tracker
@@ -52,18 +53,10 @@ class TrackState:
 
 
 @dataclass
-class NodeHealth:
-    errors: int = 0
-    faults: int = 0
+class NodeHealth(ModuleHealth):
     bad_sensors: int = 0
     localizer_hz: float = 0.0
     filter_hz: float = 0.0
-    details: list[str] = field(default_factory=list)
-
-    def fault(self, bit: pm.Fault, detail: str) -> None:
-        self.faults |= int(bit)
-        self.errors += 1
-        self.details = [*self.details[-4:], detail[:90]]
 
 
 class NodeCore:
@@ -278,25 +271,9 @@ class NodeCore:
                 self.health.filter_hz = self._imu_n / dt
                 self._loc_n = self._imu_n = 0
                 self._rate_t = now
-            h = self.health
-            status = pm.HealthStatus.DEGRADED if h.faults else pm.HealthStatus.OK
-            self.outbox.append(
-                (
-                    self.coordinator,
-                    pm.Heartbeat(
-                        uptime_s=max(0.0, now - (self._t0 if self._t0 is not None else now)),
-                        health=pm.Health(
-                            status,
-                            h.faults,
-                            h.localizer_hz,
-                            None,
-                            min(h.errors, 2**32 - 1),
-                            "; ".join(h.details)[-96:],
-                        ),
-                    ),
-                )
-            )
-            h.faults = 0
+            uptime = now - (self._t0 if self._t0 is not None else now)
+            hb = self.health.heartbeat(uptime, self.health.localizer_hz)
+            self.outbox.append((self.coordinator, hb))
 
     def drain(self) -> list[Out]:
         out, self.outbox = self.outbox, []

@@ -17,7 +17,7 @@ protocol messages out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,6 +29,7 @@ from .filters.common import Status
 from .filters.strut import StrutFilter, z_meas_h
 from .filters.yaw import YawFilter, yaw_rate_input
 from .frames import tangent_basis
+from .health import ModuleHealth
 from .identify import DEFAULT_FORMAT, BitEncoder, BitFrameFormat
 from .ids import Side
 from .spec import SPEC, ModuleSpec
@@ -57,15 +58,8 @@ class SideState:
 
 
 @dataclass
-class StrutHealth:
-    errors: int = 0
-    faults: int = 0
-    details: list[str] = field(default_factory=list)
-
-    def fault(self, bit: pm.Fault, detail: str) -> None:
-        self.faults |= int(bit)
-        self.errors += 1
-        self.details = [*self.details[-4:], detail[:90]]
+class StrutHealth(ModuleHealth):
+    """The strut agent's health (no extra fields yet)."""
 
 
 class StrutCore:
@@ -353,24 +347,7 @@ class StrutCore:
             )
         if now - self._last_hb >= self.heartbeat_interval:
             self._last_hb = now
-            h = self.health
-            self.outbox.append(
-                (
-                    self.coordinator,
-                    pm.Heartbeat(
-                        max(0.0, now - self._t0),
-                        pm.Health(
-                            pm.HealthStatus.DEGRADED if h.faults else pm.HealthStatus.OK,
-                            h.faults,
-                            0.0,
-                            None,
-                            min(h.errors, 2**32 - 1),
-                            "; ".join(h.details)[-96:],
-                        ),
-                    ),
-                )
-            )
-            h.faults = 0
+            self.outbox.append((self.coordinator, self.health.heartbeat(now - self._t0, 0.0)))
 
     def drain(self) -> list[Out]:
         out, self.outbox = self.outbox, []
