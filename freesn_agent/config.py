@@ -133,15 +133,20 @@ class AgentConfig:
         return (pm.ModuleId.node if self.kind == "node" else pm.ModuleId.strut)(self.module_id)
 
 
-def load_agent_config(path: str | Path) -> AgentConfig:
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """Parse a user's TOML file; a missing/unreadable file or bad TOML is one ``ConfigError``
+    naming the file."""
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from None
-    return parse_agent_config(doc, str(p))
+
+
+def load_agent_config(path: str | Path) -> AgentConfig:
+    return parse_agent_config(read_toml(path), str(path))
 
 
 def parse_agent_config(doc: dict[str, Any], src: str = "<config>") -> AgentConfig:

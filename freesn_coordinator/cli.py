@@ -18,7 +18,6 @@ import argparse
 import asyncio
 import math
 import signal
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -40,15 +39,10 @@ def _num(t: dict[str, Any], k: str, d: float, src: str) -> float:
 
 
 def load(path: str) -> dict[str, Any]:
-    from freesn_agent.config import parse_addr
+    from freesn_agent.config import parse_addr, read_toml
 
     p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    doc = read_toml(p)
     t = doc.get("coordinator")
     if not isinstance(t, dict):
         raise ConfigError(f"{p}: [coordinator]: table required")

@@ -221,12 +221,9 @@ def parse_behaviour(data: MappingT[str, Any], source: str = "behaviour") -> Beha
 
 def load_behaviour(path: str | Path) -> Behaviour:
     """Load one behaviour file."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{p}: {exc}") from None
-    return parse_behaviour(data, str(p))
+    from freesn_agent.config import read_toml
+
+    return parse_behaviour(read_toml(path), str(path))
 
 
 def load_library(extra: Iterable[str | Path] = ()) -> list[Behaviour]:

@@ -144,3 +144,14 @@ def test_bad_configuration() -> None:
     }
     with pytest.raises(ConfigError, match="same node"):
         parse_behaviour(bad)
+
+
+def test_unreadable_or_bad_behaviour_file(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from freesn_coordinator.library import load_behaviour
+
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_behaviour(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[behaviour\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_behaviour(bad)
