@@ -7,6 +7,10 @@
 * Earth: a uniform field given in the world frame, rotated into the node frame by the node's
   world rotation ``R_w_n`` and passed through the same shell model.
 
+This is the reference (≈ 0.35 s CPU per node frame with one array, 1.2 s with five).  For fields
+at every step — moving connectors, swarms, evaluations — :class:`freesn_sim.posefield.
+PoseFieldModel` serves the same model from per-connector tables (PHYSICS.md gives its error).
+
 Geometry of one array (PHYSICS.md, "Magnet array"): the array is flat, in the tangent plane of the
 node at ``p_n``; its frame is the connector's vehicle frame V (:func:`freesn_agent.frames.
 vehicle_matrix`: z = outward normal p_n, x forward at the heading).  Cylinders have their axes

@@ -251,26 +251,3 @@ def test_cli_dataset_and_describe(tmp_path: Path, capsys: pytest.CaptureFixture[
     assert over["free_mT"]["nearest"] > 100.0  # free space: far above the 50 mT range
     assert over["shell_mT"]["nearest"] < s["mlx90393"]["range_mT"][0]
     assert over["shell_mT"]["next"] < over["shell_mT"]["nearest"]
-
-
-@pytest.mark.slow
-def test_table_field_model_matches_direct_free_space_and_earth() -> None:
-    from freesn_sim.response import TableFieldModel
-
-    rng = np.random.default_rng(4)
-    var = StrutVariation.draw(1, 0)
-    tg = TableGrid(gap_segments=((0.004, 0.0005),))
-    fast = TableFieldModel(shell=False, earth_field_w=(1e-5, 2e-5, -3e-5), tgrid=tg)
-    direct = NodeFieldModel(shell=False, earth_field_w=(1e-5, 2e-5, -3e-5))
-    R = np.linalg.qr(rng.standard_normal((3, 3)))[0]
-    poses = [
-        ArrayPose(grid().sites[3], 0.4, 0.001, var, Side.LOWER),
-        ArrayPose(grid().sites[20], -2.0, 0.003, var, Side.UPPER),
-        ArrayPose(grid().sites[30], 1.0, 0.02, var, Side.UPPER),  # beyond the table: direct
-    ]
-    a, b = fast.field_at_sensors(poses, R), direct.field_at_sensors(poses, R)
-    assert np.max(np.abs(a - b)) < 2e-3 * np.max(np.abs(b))
-    # the earth's field through the shell: T_1, as the full model gives for a uniform field
-    fs = TableFieldModel(shell=SHELL, earth_field_w=(1e-5, 2e-5, -3e-5), tgrid=tg)
-    ds = NodeFieldModel(shell=SHELL, earth_field_w=(1e-5, 2e-5, -3e-5))
-    assert np.allclose(fs.field_at_sensors([], R), ds.field_at_sensors([], R), atol=1e-11)

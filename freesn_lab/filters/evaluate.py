@@ -136,25 +136,25 @@ def truth_noise_measure(rng: np.random.Generator) -> Measure:
 def localizer_measure(
     rng: np.random.Generator, localizer: Any, max_assoc_deg: float = 20.0
 ) -> Measure:
-    """Localisation by the shipped model: the world's arrays on the node → ``NodeFieldModel``
-    (magpylib + saturating shell + earth field) → ``Mlx90393ArrayModel`` readings → ``Localizer``.
+    """Localisation by the shipped model: the world's arrays on the node → ``PoseFieldModel``
+    (the magpylib + saturating shell + earth field model, tabulated per strut connector and
+    served at any pose; PHYSICS.md) → ``Mlx90393ArrayModel`` readings → ``Localizer``.
 
     Each connector takes the detection nearest to its true direction within ``max_assoc_deg``
     (the evaluation's data association; on the robot the tracker's identities do this), else
     ``None`` (a missed frame: the filter just predicts).
     """
-    from freesn_sim.field import NodeFieldModel
+    from freesn_sim.posefield import PoseFieldModel
     from freesn_sim.sensors import Mlx90393ArrayModel
 
-    fields: dict[int, Any] = {}
+    field_model = PoseFieldModel()  # one for every node: its tables are per strut connector
     mlx: dict[int, Any] = {}
     cos_max = math.cos(math.radians(max_assoc_deg))
 
     def measure(world: Any, node_id: int, conns: Sequence[tuple[int, Side]]) -> list[F64 | None]:
-        if node_id not in fields:
-            fields[node_id] = NodeFieldModel()
+        if node_id not in mlx:
             mlx[node_id] = Mlx90393ArrayModel(rng)
-        b = fields[node_id].field_at_sensors(world.arrays(node_id), world.r_w_n(node_id))
+        b = field_model.field_at_sensors(world.arrays(node_id), world.r_w_n(node_id))
         readings, dead = mlx[node_id].read(b)
         det = localizer.locate(readings, dead)
         out: list[F64 | None] = []

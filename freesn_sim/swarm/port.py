@@ -1,7 +1,7 @@
 """The simulated hardware: what each module's ``sim`` HAL backend reads and drives.
 
 :class:`SwarmWorldPort` owns the sensor models of every module — the MLX90393 arrays over the
-tabulated shell field (:class:`~freesn_sim.swarm.fields.FieldTables`), the MPU6050s and the wheel
+pose field model (:class:`~freesn_sim.swarm.fields.FieldTables`), the MPU6050s and the wheel
 encoders — and forwards wheel and lifter commands to the world.  No agent gets it: each agent's
 HAL gets a facade bound to its own module (:meth:`SwarmWorldPort.facade`) — :class:`NodePort`
 (implements :class:`freesn_agent.hal.sim.NodeSimPort`) or :class:`StrutPort` (implements
@@ -42,7 +42,9 @@ class SwarmWorldPort:
 
         self.world = world
         self.spec = spec
-        self.fields = FieldTables(world, spec, swing, l_max, cache_dir, key_extra)
+        # the connector tables serve any pose: neither the identification swing nor the
+        # scenario (key_extra) enters them (FieldTables docstring)
+        self.fields = FieldTables(world, spec, l_max=l_max, cache_dir=cache_dir)
         self.mlx = {
             n: Mlx90393ArrayModel(np.random.default_rng([seed, 1, n])) for n in world.node_ids
         }
