@@ -6,35 +6,38 @@ to READY, and the installed size of ``freesn[hw]``.  Targets: node ≤ 150 MB, s
   the ``single-strut`` scenario, in a child process, for ``RUN_S`` s; the world shares the
   process, so the report gives the RSS before the agent was built (world only), the RSS while it
   runs, the peak (VmHWM) and the difference;
-* ``standalone``: ``freesn agent --config FILE`` as the unit starts it (module backends), under a
+* ``standalone``: ``freesn agent --config FILE`` as the unit starts it (module backends), from
+  the module's install (the ``freesn`` wheel in a fresh venv, below), under a
   ``$NOTIFY_SOCKET`` of our own: seconds from spawn to ``READY=1``, and its RSS ``RUN_S`` s
   later.  The node reads a simulated ESP32 stream on a pty (its ``serial`` backend: frames of
   what the simulated node's sensors read, so it localizes); the strut's UART is absent;
-* installed size: the wheel built from this tree installed (``pip --no-deps``) into a fresh venv
+* installed size: the module's wheel (``freesn``: protocol, freesn_agent, freesn_coordinator; no
+  simulator or lab file) built from this tree installed (``pip --no-deps``) into a fresh venv
   plus the files of its dependency closure for the ``hw`` extra, as pip would lay them out here
-  (x86_64 wheels; aarch64 ones are of similar size).
+  (x86_64 wheels; other platforms' wheels differ in size); and the same for armv7l's package set
+  (the closure with ``platform_machine == "armv7l"``: no onnxruntime), where the node agent runs
+  its localizer on the numpy backend and is measured again (x86_64 code, armv7l's packages).
 
-The helpers :func:`build_wheel`, :func:`closure` and :func:`fresh_venv` are shared with
-``tests/test_deploy_wheel.py``.
+The helpers :func:`build_wheel`, :func:`closure`, :func:`fresh_venv` and :func:`add_wheels` are
+shared with ``tests/test_deploy_wheel.py``.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import email.message
 import email.parser
 import importlib.metadata as md
 import json
 import os
 import re
-import shutil
 import socket
 import subprocess
 import sys
 import sysconfig
 import tempfile
 import time
-import tomllib
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -44,57 +47,71 @@ RUN_S = 4.0
 
 
 # --------------------------------------------------------------------------- wheel and venv
-def build_wheel(work: Path) -> Path:
-    """Build the wheel from a copy of this tree (the tree itself stays untouched)."""
-    src = work / "src"
-    src.mkdir(parents=True)
-    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    for f in ("pyproject.toml", "README.md"):
-        shutil.copy(ROOT / f, src / f)
-    for pattern in project["tool"]["setuptools"]["packages"]["find"]["include"]:
-        top = pattern.rstrip("*")
-        shutil.copytree(ROOT / top, src / top, ignore=shutil.ignore_patterns("__pycache__"))
-    dist = work / "dist"
+def build_wheel(work: Path, dist: str = "freesn") -> Path:
+    """Build release distribution ``dist`` (``freesn``: the module/coordinator one, or
+    ``freesn-sim``) from this tree with its own build backend (build_backend/freesn_build.py,
+    which stages a copy: the tree stays untouched); nothing is downloaded."""
+    out = work / "dist"
     subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-         "-q", "-w", str(dist), str(src)],
+         "-q", "-w", str(out), "--config-settings", f"dist={dist}", str(ROOT)],
         check=True, capture_output=True,
     )  # fmt: skip
-    (wheel,) = dist.glob("freesn-*.whl")
+    (wheel,) = out.glob(f"{_canon(dist).replace('-', '_')}-*.whl")
     return wheel
 
 
-def _requires(reqs: list[str], extras: set[str]) -> list[tuple[str, set[str]]]:
+def _canon(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def wheel_metadata(wheel: Path) -> email.message.Message:
+    """The METADATA of a built wheel."""
+    with zipfile.ZipFile(wheel) as z:
+        name = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
+        return email.parser.Parser().parsestr(z.read(name).decode())
+
+
+def _requires(
+    reqs: list[str], extras: set[str], machine: str | None = None
+) -> list[tuple[str, set[str]]]:
+    """The requirements of ``reqs`` that apply with ``extras``, on this machine or, with
+    ``machine``, as if ``platform_machine`` were that (``"armv7l"``: no onnxruntime)."""
     from packaging.requirements import Requirement
 
+    env = {} if machine is None else {"platform_machine": machine}
     out = []
     for r in reqs:
         req = Requirement(r)
-        if req.marker is None or any(req.marker.evaluate({"extra": e}) for e in extras | {""}):
+        if req.marker is None or any(
+            req.marker.evaluate({**env, "extra": e}) for e in extras | {""}
+        ):
             out.append((req.name, set(req.extras)))
     return out
 
 
-def closure(wheel: Path, extras: set[str]) -> list[md.Distribution]:
-    """The installed distributions ``freesn[extras]`` needs, from the wheel's own metadata."""
-    with zipfile.ZipFile(wheel) as z:
-        meta_name = next(n for n in z.namelist() if n.endswith(".dist-info/METADATA"))
-        meta = email.parser.Parser().parsestr(z.read(meta_name).decode())
-    todo = [("freesn", set(extras))]
+def closure(
+    wheels: list[Path], extras: set[str], machine: str | None = None
+) -> list[md.Distribution]:
+    """The installed distributions that ``wheels[0]`` with ``extras`` needs (on ``machine``,
+    see :func:`_requires`), the wheels' own metadata standing for the distributions they hold
+    (``freesn-sim`` needs ``freesn``)."""
+    metas = {_canon(m["Name"]): m for m in map(wheel_metadata, wheels)}
+    todo = [(_canon(wheel_metadata(wheels[0])["Name"]), set(extras))]
     seen: dict[str, md.Distribution] = {}
     done: set[tuple[str, frozenset[str]]] = set()
     while todo:
         name, ex = todo.pop()
-        norm = re.sub(r"[-_.]+", "-", name).lower()
+        norm = _canon(name)
         if (norm, frozenset(ex)) in done:
             continue
         done.add((norm, frozenset(ex)))
-        if norm == "freesn":
-            todo += _requires(meta.get_all("Requires-Dist") or [], ex)
+        if norm in metas:
+            todo += _requires(metas[norm].get_all("Requires-Dist") or [], ex, machine)
             continue
         dist = md.distribution(name)
         seen[norm] = dist
-        todo += _requires(dist.requires or [], ex)
+        todo += _requires(dist.requires or [], ex, machine)
     return sorted(seen.values(), key=lambda d: d.metadata["Name"].lower())
 
 
@@ -107,41 +124,55 @@ def _dist_bytes(dist: md.Distribution) -> int:
     return total
 
 
-def fresh_venv(work: Path, wheel: Path, extras: set[str]) -> tuple[Path, dict[str, Any]]:
+def fresh_venv(
+    work: Path, wheel: Path, extras: set[str], machine: str | None = None
+) -> tuple[Path, dict[str, Any]]:
     """A new venv with the wheel pip-installed (``--no-deps``, no index) and exactly the
-    dependency closure of ``freesn[extras]`` visible, linked from this environment (so nothing
-    is downloaded).  Returns its ``bin`` directory and the installed sizes (MB)."""
-    venv = work / "venv"
+    dependency closure of ``freesn[extras]`` visible (on ``machine``: ``"armv7l"`` leaves
+    onnxruntime out as pip would there), linked from this environment (so nothing is
+    downloaded).  Returns its ``bin`` directory and the installed sizes (MB)."""
+    tag = "" if machine is None else f"-{machine}"
+    venv = work / f"venv{tag}"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
-    py = venv / "bin" / "python"
-    subprocess.run(
-        [sys.executable, "-m", "pip", "--python", str(py), "install", "--no-deps", "--no-index",
-         "-q", str(wheel)],
-        check=True, capture_output=True,
-    )  # fmt: skip
-    purelib = subprocess.run(
-        [str(py), "-c", "import sysconfig; print(sysconfig.get_path('purelib'))"],
-        check=True, capture_output=True, text=True,
-    ).stdout.strip()  # fmt: skip
-    deps_dir = work / "deps"
-    deps_dir.mkdir()
-    sizes: dict[str, float] = {}
-    for dist in closure(wheel, extras):
-        tops = {Path(str(f)).parts[0] for f in dist.files or () if not str(f).startswith("..")}
-        for top in tops:
-            src = Path(str(dist.locate_file(top)))
-            if src.exists() and not (deps_dir / top).exists():
-                (deps_dir / top).symlink_to(src)
-        sizes[dist.metadata["Name"]] = round(_dist_bytes(dist) / 1e6, 1)
-    # the venv has no pip: its site-packages holds the wheel's files (and .pyc pip compiled)
-    freesn_bytes = _tree_bytes(Path(purelib))
-    (Path(purelib) / "_freesn_deps.pth").write_text(f"{deps_dir}\n")
+    sizes = add_wheels(venv / "bin", [wheel], extras, work / f"deps{tag}", machine)
+    freesn_bytes = _tree_bytes(_purelib(venv / "bin"))
     info = {
         "freesn_mb": round(freesn_bytes / 1e6, 1),
         "dependencies_mb": sizes,
         "total_mb": round(freesn_bytes / 1e6 + sum(sizes.values()), 1),
     }
     return venv / "bin", info
+
+
+def _purelib(bin_dir: Path) -> Path:
+    code = "import sysconfig; print(sysconfig.get_path('purelib'))"
+    res = subprocess.run([str(bin_dir / "python"), "-c", code], check=True, capture_output=True)
+    return Path(res.stdout.decode().strip())
+
+
+def add_wheels(
+    bin_dir: Path, wheels: list[Path], extras: set[str], deps_dir: Path, machine: str | None = None
+) -> dict[str, float]:
+    """Install ``wheels[0]`` (``--no-deps``, no index) into the venv of ``bin_dir`` and make the
+    dependency closure of ``wheels[0]`` with ``extras`` visible there: each distribution's
+    top-level files linked into ``deps_dir`` (one ``.pth``), the project's other wheels in
+    ``wheels[1:]`` counted as installed.  Returns the closure's sizes (MB) by distribution."""
+    subprocess.run(
+        [sys.executable, "-m", "pip", "--python", str(bin_dir / "python"), "install", "--no-deps",
+         "--no-index", "-q", str(wheels[0])],
+        check=True, capture_output=True,
+    )  # fmt: skip
+    deps_dir.mkdir(exist_ok=True)
+    sizes: dict[str, float] = {}
+    for dist in closure(wheels, extras, machine):
+        tops = {Path(str(f)).parts[0] for f in dist.files or () if not str(f).startswith("..")}
+        for top in tops:
+            src = Path(str(dist.locate_file(top)))
+            if src.exists() and not (deps_dir / top).exists():
+                (deps_dir / top).symlink_to(src)
+        sizes[dist.metadata["Name"]] = round(_dist_bytes(dist) / 1e6, 1)
+    (_purelib(bin_dir) / "_freesn_deps.pth").write_text(f"{deps_dir}\n")
+    return sizes
 
 
 def _tree_bytes(root: Path) -> int:
@@ -260,9 +291,11 @@ class _Esp32Feeder:
         os.close(self.slave)
 
 
-def _standalone(kind: str, work: Path) -> dict[str, Any]:
-    """``freesn agent --config`` in a child with our own NOTIFY_SOCKET: READY time and RSS; a
-    node gets a simulated ESP32 stream on a pty (:class:`_Esp32Feeder`), a strut no device."""
+def _standalone(kind: str, work: Path, bin_dir: Path, tag: str = "") -> dict[str, Any]:
+    """``bin_dir/freesn agent --config`` (the module's install) in a child with our own
+    NOTIFY_SOCKET: READY time and RSS; a node gets a simulated ESP32 stream on a pty
+    (:class:`_Esp32Feeder`), a strut no device.  The agent's log lines of level warning and
+    above are returned too (the module's backends say there what they lack)."""
     from protocol.signing import generate_key_file
 
     key = work / "swarm.key"
@@ -277,19 +310,21 @@ def _standalone(kind: str, work: Path) -> dict[str, Any]:
     text = text.replace('"/dev/ttyS1"', json.dumps(tty))
     text = re.sub(r'listen = "0.0.0.0:\d+"', 'listen = "127.0.0.1:0"', text)
     text = text.replace('coordinator = "192.168.4.1:7600"', 'coordinator = "127.0.0.1:9"')
-    cfg = work / f"{kind}.toml"
+    cfg = work / f"{kind}{tag}.toml"
     cfg.write_text(text)
-    sock_path = work / f"notify-{kind}.sock"
+    sock_path = work / f"notify-{kind}{tag}.sock"
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(sock_path))
     sock.settimeout(30)
-    env = {**os.environ, "NOTIFY_SOCKET": str(sock_path), "OPENBLAS_NUM_THREADS": "1"}
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
+    env |= {"NOTIFY_SOCKET": str(sock_path), "OPENBLAS_NUM_THREADS": "1"}
+    log = work / f"{kind}{tag}.log"
     t0 = time.perf_counter()
-    proc = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from freesn_agent.cli import main; sys.exit(main())",
-         "agent", "--config", str(cfg)],
-        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+    with log.open("wb") as err:
+        proc = subprocess.Popen(
+            [str(bin_dir / "freesn"), "--log-format", "text", "agent", "--config", str(cfg)],
+            cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=err,
+        )  # fmt: skip
     ready = None
     try:
         while ready is None:
@@ -309,7 +344,21 @@ def _standalone(kind: str, work: Path) -> dict[str, Any]:
         "rss_mb": round(rss, 1),
         "rss_peak_mb": round(hwm, 1),
         "devices": "simulated ESP32 stream on a pty" if feeder is not None else "absent",
+        "log_warnings": _warnings(log.read_text(errors="replace")),
     }
+
+
+def _backend_of(bin_dir: Path) -> str:
+    """The localizer backend ``"auto"`` resolves to in the install of ``bin_dir``."""
+    code = "from freesn_agent.localizer import model; print(model.resolve_backend('auto'))"
+    res = subprocess.run([str(bin_dir / "python"), "-c", code], check=True, capture_output=True)
+    return res.stdout.decode().strip()
+
+
+def _warnings(text: str, keep: int = 5) -> dict[str, Any]:
+    """How many log lines are warnings or worse, and the first ``keep`` distinct ones."""
+    bad = [ln for ln in text.splitlines() if re.search(r"\b(WARNING|ERROR|CRITICAL)\b", ln)]
+    return {"count": len(bad), "first": list(dict.fromkeys(bad))[:keep]}
 
 
 def run() -> dict[str, Any]:
@@ -323,17 +372,29 @@ def run() -> dict[str, Any]:
         out[f"{kind}_sim"] = json.loads(res.stdout.strip().splitlines()[-1])
     with tempfile.TemporaryDirectory() as d:
         work = Path(d)
-        for kind in ("node", "strut"):
-            out[f"{kind}_standalone"] = _standalone(kind, work)
         t0 = time.perf_counter()
         wheel = build_wheel(work / "w")
-        _, size = fresh_venv(work / "w", wheel, {"hw"})
+        bin_dir, size = fresh_venv(work / "w", wheel, {"hw"})
         out["install_hw"] = {**size, "wheel_kb": round(wheel.stat().st_size / 1e3),
                              "build_install_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+        for kind in ("node", "strut"):
+            out[f"{kind}_standalone"] = _standalone(kind, work, bin_dir)
+        # armv7l's package set (no onnxruntime wheel there): the node on the numpy backend
+        arm_bin, arm_size = fresh_venv(work / "w", wheel, {"hw"}, machine="armv7l")
+        out["install_hw_armv7l_set"] = arm_size
+        out["node_standalone_numpy_backend"] = {
+            **_standalone("node", work, arm_bin, "-armv7l"),
+            "backend": _backend_of(arm_bin),
+        }
     out["targets"] = {
         "node_rss_mb<=150": out["node_standalone"]["rss_mb"] <= 150,
         "strut_rss_mb<=100": out["strut_standalone"]["rss_mb"] <= 100,
-        "ready_s<=5": max(out[f"{k}_standalone"]["ready_s"] for k in ("node", "strut")) <= 5,
+        "ready_s<=5": max(
+            out[k]["ready_s"]
+            for k in ("node_standalone", "strut_standalone", "node_standalone_numpy_backend")
+        )
+        <= 5,
+        "node_numpy_rss_mb<=150": out["node_standalone_numpy_backend"]["rss_mb"] <= 150,
     }
     out["platform"] = sysconfig.get_platform()
     return out

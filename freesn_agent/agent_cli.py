@@ -19,7 +19,13 @@ import os
 import sys
 from typing import Any
 
+from .device_log import device_paths
 from .errors import ConfigError
+
+SIM_ONLY = (
+    '{src}: {kind}.backend: "sim" runs only inside `freesn swarm` (it needs the simulated '
+    'world); on a module use "smbus2" or "serial"'
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,20 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _device_paths(kind: str, dcfg: dict[str, Any]) -> list[str]:
-    backend = dcfg.get("backend")
-    if backend == "smbus2":
-        buses = dcfg.get("buses") if kind == "magnetometer" else [dcfg]
-        return [
-            f"/dev/i2c-{b['bus']}"
-            for b in buses or ()
-            if isinstance(b, dict) and isinstance(b.get("bus", 1), int)
-        ] or (["/dev/i2c-1"] if kind == "imu" else [])
-    if backend == "serial" and isinstance(dcfg.get("port"), str):
-        return [dcfg["port"]]
-    return []
-
-
 def device_findings(src: str, kind: str, dcfg: dict[str, Any]) -> tuple[list[str], list[str]]:
     """(problems, warnings) for one device table of an agent config."""
     from .keygen_cli import user_name
@@ -50,11 +42,8 @@ def device_findings(src: str, kind: str, dcfg: dict[str, Any]) -> tuple[list[str
     problems: list[str] = []
     warnings: list[str] = []
     if dcfg.get("backend") == "sim":
-        problems.append(
-            f'{src}: {kind}.backend: "sim" runs only inside `freesn swarm` (it needs the simulated '
-            'world); on a module use "smbus2" or "serial"'
-        )
-    for path in dict.fromkeys(_device_paths(kind, dcfg)):
+        problems.append(SIM_ONLY.format(src=src, kind=kind))
+    for path in dict.fromkeys(device_paths(kind, dcfg)):
         what = f"{src}: {kind}: {path}"
         if not os.path.exists(path):
             warnings.append(
@@ -131,6 +120,9 @@ def run(args: argparse.Namespace) -> int:
         return check(args, cfg)
     if cfg.key_file is None:
         raise ConfigError(f"{args.config}: agent.key_file: required to sign datagrams")
+    for kind, dcfg in cfg.devices.items():
+        if dcfg.get("backend") == "sim":
+            raise ConfigError(SIM_ONLY.format(src=args.config, kind=kind))
     from protocol.signing import EpochStore, wall_clock_epoch
 
     from .keygen_cli import load_swarm_key
@@ -138,6 +130,24 @@ def run(args: argparse.Namespace) -> int:
 
     key = load_swarm_key(cfg.key_file, f"{args.config}: agent.key_file")
     epoch = EpochStore(cfg.epoch_file).next_epoch() if cfg.epoch_file else wall_clock_epoch()
+
+    import logging
+
+    devs = ", ".join(
+        f"{k} {v.get('backend')}"
+        + (f" {','.join(device_paths(k, v))}" if device_paths(k, v) else "")
+        for k, v in cfg.devices.items()
+    )
+    logging.getLogger("freesn.agent").info(
+        "agent %s from %s: listen %s, coordinator %s, key %s, epoch %d; devices: %s",
+        cfg.me,
+        args.config,
+        ":".join(map(str, cfg.listen)),
+        ":".join(map(str, cfg.coordinator)),
+        key.fingerprint(),
+        epoch,
+        devs or "none",
+    )
 
     async def main() -> None:
         rt = AgentRuntime(cfg, key, epoch)

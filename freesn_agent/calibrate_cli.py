@@ -1,4 +1,8 @@
-"""``freesn calibrate node --config FILE``: record a node's zero-field magnetometer offsets.
+"""``freesn calibrate node|imu --config FILE``: a node's zero-field magnetometer offsets, or a
+module's IMU calibration (``imu``: gyro bias at rest and the six-position accelerometer,
+:mod:`freesn_agent.calibrate_imu`).
+
+``node``:
 
 Detach every connector (no strut magnet near the node), keep the node still, then run this on the
 node with its agent config (the agent itself stopped: the bus is the agent's).  It reads
@@ -28,8 +32,14 @@ from .errors import ConfigError
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("target", choices=["node"], help="what to calibrate")
-    p.add_argument("--config", required=True, help="the node's agent TOML file")
+    from .calibrate_imu import add_arguments as add_imu_arguments
+
+    p.add_argument(
+        "target",
+        choices=["node", "imu"],
+        help="node: magnetometer offsets; imu: gyro bias + six-position accelerometer",
+    )
+    p.add_argument("--config", required=True, help="the module's agent TOML file")
     p.add_argument("--frames", type=int, default=64, help="zero frames to average (default 64)")
     p.add_argument("--hz", type=float, default=20.0, help="read rate (default 20 Hz)")
     p.add_argument(
@@ -41,6 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--force", action="store_true", help="write even when a sensor's offset is implausible"
     )
+    add_imu_arguments(p)
 
 
 def calibrate_node(
@@ -125,6 +136,10 @@ def calibrate_node(
 def run(args: argparse.Namespace) -> int:
     from .config import load_agent_config
 
+    if getattr(args, "target", "node") == "imu":
+        from .calibrate_imu import run as run_imu
+
+        return run_imu(args)
     cfg = load_agent_config(args.config)
     _, _, written = calibrate_node(cfg, args.frames, args.hz, args.out, args.force)
     return 0 if written else 2

@@ -46,6 +46,7 @@ COMMANDS: dict[str, Command] = {
     "status": Command(
         "freesn_coordinator.status_cli", "print the coordinator's modules, topology and poses"
     ),
+    "behave": Command("freesn_coordinator.behave_cli", "start, stop or list library behaviours"),
     "replay": Command("freesn_coordinator.replay_cli", "re-run the coordinator from a recording"),
     "swarm": Command(
         "freesn_sim.swarm_cli",
@@ -85,6 +86,7 @@ EXTRAS: dict[str, str] = {
     "onnx": "train",
     "onnxscript": "train",
     "mujoco": "physics",
+    "matplotlib": "plot",
     "foxglove": "viz",
     "mcap": "viz",
     "websockets": "viz",

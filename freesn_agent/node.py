@@ -29,6 +29,7 @@ from numpy.typing import NDArray
 
 from protocol import messages as pm
 
+from .filters.bias import RestGyroBias
 from .filters.node import NodeFilter, tilt_quat
 from .grid import grid
 from .health import CONTROL, ModuleHealth, may_control
@@ -87,6 +88,7 @@ class NodeCore:
         self.localizer = localizer
         self.tracker = Tracker(vanish_after_s=1.0)  # tolerate short localizer dropouts
         self.filter = NodeFilter()
+        self.gyro_bias = RestGyroBias()  # estimated whenever the node is at rest
         self.fmt = fmt
         self.decode_unknown = decode_unknown
         self.heartbeat_interval = heartbeat_interval
@@ -134,6 +136,7 @@ class NodeCore:
         self._last_imu = now
         if dt <= 0.0:
             return
+        gyro = gyro - np.asarray(self.gyro_bias.update(dt, gyro, accel))
         est = self.filter.update(gyro.tolist(), accel.tolist(), dt)
         self.q_h_n = est.q_h_n
         self.omega_n = gyro

@@ -22,6 +22,7 @@ endpoint, outbox flush, systemd notify/watchdog, signals, lifecycle):
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -30,10 +31,11 @@ import numpy as np
 
 from protocol import messages as pm
 from protocol.faults import FaultConfig
-from protocol.link import LinkConfig, Received
+from protocol.link import Event, LinkConfig, PeerDown, PeerUp, Received
 from protocol.signing import SwarmKey
 
 from .config import AgentConfig
+from .device_log import DeviceWatch, RateLimited
 from .hal import HalContext, HalError, open_device
 from .ids import Side
 from .node import NodeCore
@@ -43,6 +45,8 @@ from .strut import StrutCore
 
 #: what a device read/write may raise without ending a loop
 HAL_ERRORS: tuple[type[Exception], ...] = (HalError, OSError)
+
+log = logging.getLogger("freesn.agent")
 
 
 class AgentRuntime(ServiceShell):
@@ -106,6 +110,15 @@ class AgentRuntime(ServiceShell):
         self._restored = -1  # the coordinator's epoch in the peer table loaded at start
         self._bound_at = 0.0
         self.peers: dict[pm.ModuleId, Addr] = dict(cfg.peers)
+        #: one failing/recovered log state per device (and per direction for the wheels)
+        self.watch: dict[str, DeviceWatch] = {}
+        for k, v in cfg.devices.items():
+            names = ("wheels.encoders", "wheels.motors") if k == "wheels" else (k,)
+            for n in names:
+                self.watch[n] = DeviceWatch(n, v, log, str(cfg.me))
+        self._overruns: dict[str, RateLimited] = {}
+        self._escaped = RateLimited(log)
+        self._silence_logged = False
         if cfg.kind == "node":
             self._hal_loop("magnetometer", cfg.localizer_hz, self._node_mag_loop)
             self._hal_loop("imu", cfg.filter_hz, self._node_imu_loop)
@@ -116,9 +129,23 @@ class AgentRuntime(ServiceShell):
             self._hal_loop("tick", cfg.report_hz, self._tick)
 
     def _hal_loop(self, name: str, hz: float, body: Callable[[float], None]) -> None:
+        self._overruns[name] = RateLimited(log)
         self.every(
-            name, hz, body, recover=HAL_ERRORS, on_error=self._loop_fault, on_overrun=self._overrun
+            name,
+            hz,
+            body,
+            recover=HAL_ERRORS,
+            on_error=self._loop_fault,
+            on_overrun=lambda: self._overrun(name, hz),
         )
+
+    def _device(self, name: str, now: float, exc: BaseException | None) -> None:
+        w = self.watch.get(name)
+        if w is not None:
+            if exc is None:
+                w.ok(now)
+            else:
+                w.failed(now, exc)
 
     # ------------------------------------------------------------------ shell hooks
     def outgoing(self) -> list[Out]:
@@ -171,6 +198,15 @@ class AgentRuntime(ServiceShell):
             silent = p is None or not p.alive
             if silent and now - self._bound_at >= link.config.peer_timeout_s:
                 health.faults |= int(pm.Fault.NO_COORDINATOR)
+                if not self._silence_logged:  # once per silence (PeerUp ends it)
+                    self._silence_logged = True
+                    log.warning(
+                        "%s: no datagram from the coordinator at %s for %.1f s: is it running, "
+                        "at this address, with the same swarm key?",
+                        self.cfg.me,
+                        ":".join(map(str, self.coordinator_addr)),
+                        now - max(self._bound_at, -math.inf if p is None else p.last_seen),
+                    )
         self.core.tick(now)
 
     def on_bound(self, now: float) -> None:
@@ -187,9 +223,28 @@ class AgentRuntime(ServiceShell):
 
     def _loop_fault(self, name: str, exc: Exception) -> None:
         self.core.health.fault(pm.Fault.BUS, f"{name}: {exc}")
+        self._escaped.hit(
+            self.now, "%s: loop %s: %s: %s", self.cfg.me, name, type(exc).__name__, exc
+        )
 
-    def _overrun(self) -> None:
+    def _overrun(self, name: str = "", hz: float = 0.0) -> None:
         self.core.health.faults |= int(pm.Fault.LOOP_OVERRUN)
+        lim = self._overruns.get(name)
+        if lim is not None:  # overload: this agent cannot keep the loop's rate
+            lim.hit(
+                self.now,
+                "%s: loop %s cannot keep %g Hz (overload; missed cycles skipped)",
+                self.cfg.me,
+                name,
+                hz,
+            )
+
+    def on_link_event(self, now: float, ev: Event) -> None:
+        if isinstance(ev, PeerUp) and ev.peer == self.core.coordinator:
+            self._silence_logged = False
+            log.info("%s: coordinator %s up", self.cfg.me, ev.peer)
+        elif isinstance(ev, PeerDown) and ev.peer == self.core.coordinator:
+            log.warning("%s: coordinator %s down (silent, retrying)", self.cfg.me, ev.peer)
 
     # ------------------------------------------------------------------ loops
     def _node_mag_loop(self, now: float) -> None:
@@ -199,7 +254,9 @@ class AgentRuntime(ServiceShell):
             b = self.devices["magnetometer"].read()
         except HAL_ERRORS as exc:
             core.on_magnetometer_error(exc)
+            self._device("magnetometer", now, exc)
             return
+        self._device("magnetometer", now, None)
         b = np.asarray(b, dtype=np.float64)
         if self.mag_calibration is not None:  # offsets removed, flagged sensors masked (NaN)
             b = self.mag_calibration.apply(b)
@@ -214,7 +271,9 @@ class AgentRuntime(ServiceShell):
             s = self.devices["imu"].read()
         except HAL_ERRORS as exc:
             core.on_imu_error(exc)
+            self._device("imu", now, exc)
             return
+        self._device("imu", now, None)
         core.on_imu(now, s.accel, s.gyro)
 
     def _strut_sense_loop(self, now: float) -> None:
@@ -222,14 +281,19 @@ class AgentRuntime(ServiceShell):
         assert isinstance(core, StrutCore)
         try:
             enc = self.devices["wheels"].read_encoders()
-            core.on_encoders(now, np.asarray(enc, dtype=np.float64))
         except HAL_ERRORS as exc:
             core.on_error(pm.Fault.ENCODER, exc)
+            self._device("wheels.encoders", now, exc)
+        else:
+            self._device("wheels.encoders", now, None)
+            core.on_encoders(now, np.asarray(enc, dtype=np.float64))
         try:
             s = self.devices["imu"].read()
         except HAL_ERRORS as exc:
             core.on_error(pm.Fault.IMU, exc)
+            self._device("imu", now, exc)
             return
+        self._device("imu", now, None)
         core.on_imu(now, s.accel, s.gyro)
 
     def _strut_act_loop(self, now: float) -> None:
@@ -240,11 +304,17 @@ class AgentRuntime(ServiceShell):
                 self.devices["lifter"].set_target(side, h)
             except HAL_ERRORS as exc:
                 core.on_error(pm.Fault.LIFTER, exc)
+                self._device("lifter", now, exc)
+            else:
+                self._device("lifter", now, None)
         for side, (wl, wr) in core.wheel_targets(now).items():
             try:
                 self.devices["wheels"].set_speeds(Side(side), wl, wr)
             except HAL_ERRORS as exc:
                 core.on_error(pm.Fault.MOTOR, exc)
+                self._device("wheels.motors", now, exc)
+            else:
+                self._device("wheels.motors", now, None)
 
 
 def wall_epoch() -> int:

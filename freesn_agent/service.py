@@ -51,6 +51,7 @@ overrides the hooks :meth:`~ServiceShell.outgoing`, :meth:`~ServiceShell.route`,
 from __future__ import annotations
 
 import asyncio
+import logging
 import os
 import signal
 from collections.abc import Callable, Iterable, Sequence
@@ -71,8 +72,11 @@ from protocol.signing import (
     SwarmKey,
     peer_table_path,
 )
+from protocol.transport import Transport
 
 from .sdnotify import Notifier
+
+log = logging.getLogger("freesn.service")
 
 Addr = tuple[Any, ...]
 Out = tuple[pm.ModuleId, pm.Message]
@@ -123,6 +127,8 @@ class ServiceShell:
         self.faults = faults
         self.notifier = notifier or Notifier()
         self.link_config = link_config
+        #: what carries the datagrams (protocol.transport; None: UDP), set before start()
+        self.transport: Transport | None = None
         path: Path | None = None
         if peer_table is None and isinstance(epoch, BootEpoch):
             path = peer_table_path(epoch.path)
@@ -232,9 +238,16 @@ class ServiceShell:
             faults=self.faults,
             persist=None if store is None else store.save,
             name=self.name,
+            transport=self.transport,
         )
         self.on_bound(loop.time())
         self.notifier.ready(f"{self.name} bound to {self.endpoint.local_addr}")
+        log.info(
+            "%s listening on %s (loops %s)",
+            self.name,
+            _fmt_addr(self.endpoint.local_addr),
+            ", ".join(f"{s.name} {1.0 / s.period:g} Hz" for s in self.loops) or "none",
+        )
         for spec in self.loops:
             self._alive[spec.name] = False
             self._tasks.append(asyncio.create_task(self._periodic(spec)))
@@ -304,6 +317,16 @@ class ServiceShell:
                 self.loop_errors += 1
                 if spec.on_error is not None:
                     spec.on_error(spec.name, exc)
+            except Exception as exc:  # ends the loop: say so now, not at SIGTERM
+                log.error(
+                    "%s: loop %s ended: %s: %s; the watchdog stops pinging, so systemd "
+                    "restarts the service",
+                    self.name,
+                    spec.name,
+                    type(exc).__name__,
+                    exc,
+                )
+                raise
             self._alive[spec.name] = True
             self.flush()
             nxt += period
@@ -315,12 +338,28 @@ class ServiceShell:
             await asyncio.sleep(max(0.0, delay))
 
     async def _watchdog(self, interval: float) -> None:
+        stalled: list[str] = []
         while True:
             await asyncio.sleep(interval)
             if all(self._alive.values()):
+                if stalled:
+                    log.info(
+                        "%s: loops running again (%s); watchdog pings resumed",
+                        self.name,
+                        ", ".join(stalled),
+                    )
+                    stalled = []
                 self.notifier.watchdog()
                 for k in self._alive:
                     self._alive[k] = False
+            elif not stalled:  # once per stall, not every interval
+                stalled = [k for k, v in self._alive.items() if not v]
+                log.warning(
+                    "%s: watchdog not pinged: loop %s made no iteration in %.1f s",
+                    self.name,
+                    ", ".join(stalled),
+                    interval,
+                )
 
     # ------------------------------------------------------------------ network
     def flush(self) -> None:
@@ -352,3 +391,11 @@ class ServiceShell:
         if ack is not None and isinstance(ev.message, pm.Command) and self.endpoint is not None:
             self.endpoint.ack(ev, ack.status, ack.detail)
         self.flush()
+
+
+def _fmt_addr(addr: Any) -> str:
+    """``host:port`` of a socket address (``[v6]:port`` for IPv6)."""
+    if isinstance(addr, tuple) and len(addr) >= 2:
+        host = str(addr[0])
+        return f"[{host}]:{addr[1]}" if ":" in host else f"{host}:{addr[1]}"
+    return str(addr)

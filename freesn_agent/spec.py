@@ -65,12 +65,26 @@ class ModuleSpec:
     bit_rate: float = 2.0  # bit/s
     # Sec. III-B: the minimum central angle between two connectors (< 60°; NMS uses 55°)
     min_connector_angle: float = math.radians(55.0)
+    # Holding limits of the magnetic connector (not in Table I; Sec. II-A: a connector lets go
+    # when its magnets are "retracted until the attraction is small enough").  Assumed: an
+    # attached connector lets go at 8 mm, a free one is pulled in from 5 mm (the simulated world's
+    # detach/attach heights, freesn_sim/KINEMATICS.md); a strut uses them to know, from its own
+    # lifter, that a side it retracted is no longer attached (issue 12, detach end to end).
+    magnet_release_height: float = 0.008  # m
+    magnet_capture_height: float = 0.005  # m
 
     def __post_init__(self) -> None:
         if not 0.0 < self.wheel_interval < 2.0 * self.node_radius:
             raise ValueError("wheel_interval must lie in (0, 2·node_radius) for Eq. 7")
         if self.magnet_height_min >= self.magnet_height_max:
             raise ValueError("magnet_height_min must be below magnet_height_max")
+        if not (
+            self.magnet_height_min
+            < self.magnet_capture_height
+            < self.magnet_release_height
+            <= self.magnet_height_max
+        ):
+            raise ValueError("need magnet_height_min < capture < release ≤ magnet_height_max")
 
     @property
     def strut_reach(self) -> float:

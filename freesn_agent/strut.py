@@ -12,12 +12,17 @@ protocol messages out.
   that node's ``q_h_n``, gyro and ``p_n`` from its ``NodeReport``; the yaw-difference filter
   (Sec. IV-B3, Eq. 16-19) when both sides are attached.
 * commands: ``MagnetHeight``, ``WheelDrive``, ``AttachSide``, ``StopAll`` (acked by the caller).
+* attachments: a side is attached when the coordinator says so (``AttachSide``) or a node reports
+  it, and only while its magnets can hold (the lifter, modelled at Table I's rated speed, below
+  ``spec.magnet_release_height``).  The strut drops a stale attachment by itself — its lifter
+  retracted past the holding limit, or no report from that node for ``stale_after`` s — so a side
+  that was pulled off or lifted answers identification requests again (:attr:`StrutCore.released`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -25,6 +30,7 @@ from numpy.typing import NDArray
 from protocol import messages as pm
 
 from .control.arc import ArcController
+from .filters.bias import RestGyroBias
 from .filters.common import Status
 from .filters.strut import StrutFilter, z_meas_h
 from .filters.yaw import YawFilter, yaw_rate_input
@@ -55,6 +61,13 @@ class SideState:
     node_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
     p_n: tuple[float, float, float] | None = None
     p_t: float = -math.inf
+    #: the lifter's height (m), modelled from the commands at the rated speed (Table I)
+    height_est: float = 0.0
+    #: nodes whose tracks this side's current bit frame answers
+    asked_by: set[pm.ModuleId] = field(default_factory=set)
+    #: commands to list in StrutReport.done once carried out (0: none)
+    target_cmd: int = 0
+    height_cmd_id: int = 0
 
 
 @dataclass
@@ -73,6 +86,7 @@ class StrutCore:
         rest_height: float = 0.0,
         repeats: int = 3,
         coordinator: pm.ModuleId | None = None,
+        stale_after: float = 3.0,
     ) -> None:
         self.strut_id = strut_id
         self.me = pm.ModuleId.strut(strut_id)
@@ -81,21 +95,31 @@ class StrutCore:
         self.spec = spec
         self.heartbeat_interval = heartbeat_interval
         self.report_interval = report_interval
-        self.sides = {s: SideState(height_cmd=rest_height) for s in Side}
+        self.sides = {s: SideState(height_cmd=rest_height, height_est=rest_height) for s in Side}
+        #: an attached side with no report from its node for this long (s) is dropped
+        self.stale_after = stale_after
+        #: attachments dropped by the strut itself: (time, side, node, why)
+        self.released: list[tuple[float, Side, pm.ModuleId, str]] = []
+        self._last_lift: float | None = None
         self.rest_height = rest_height
         # frames per answer (a later broadcast starts a new one): the node accepts two matching
         # repetitions, so three let a decoder that starts within the first still decode
         self.repeats = repeats
         self.filter = StrutFilter(spec=spec)
+        self.gyro_bias = RestGyroBias()  # estimated whenever the strut is at rest
         self.yaw = YawFilter()
         self.arc = ArcController(spec=spec)
         self.targets_reached = 0
+        self.done: list[tuple[float, int]] = []  # (t, command_id) carried out: StrutReport.done
         self.health = StrutHealth()
         self.accel: F64 | None = None
         self.gyro: F64 = np.zeros(3)
         self.wheel_rate: F64 = np.zeros((2, 2))
         self._enc_prev: tuple[float, F64] | None = None
         self._last_imu: float | None = None
+        self._imu_n = 0  # IMU samples since _rate_t: the filter rate in the heartbeat
+        self._rate_t = 0.0
+        self.filter_hz = 0.0
         self._last_hb = -math.inf
         self._last_rep = -math.inf
         self._t0 = 0.0
@@ -106,7 +130,7 @@ class StrutCore:
 
     # ------------------------------------------------------------------ sensors
     def start(self, now: float) -> None:
-        self._t0 = now
+        self._t0 = self._rate_t = now
         caps = pm.Capability.ENCODER | pm.Capability.LIFTER | pm.Capability.VEHICLE
         self.outbox.append(
             (
@@ -125,10 +149,17 @@ class StrutCore:
         self._enc_prev = (now, angles.copy())
 
     def on_imu(self, now: float, accel: F64, gyro: F64) -> None:
-        """Strut filter step (Eq. 8) against the reference node (lower side if attached)."""
-        self.accel, self.gyro = accel, gyro
+        """Strut filter step (Eq. 8) against the reference node (lower side if attached), with
+        the gyro bias estimated at rest (:class:`~freesn_agent.filters.bias.RestGyroBias`)."""
         dt = 0.01 if self._last_imu is None else now - self._last_imu
         self._last_imu = now
+        self._imu_n += 1
+        still = float(np.max(np.abs(self.wheel_rate))) < 1e-3 and not any(
+            now < st.wheel_until or st.target is not None for st in self.sides.values()
+        )
+        if dt > 0.0:
+            gyro = gyro - np.asarray(self.gyro_bias.update(dt, gyro, accel, still))
+        self.accel, self.gyro = accel, gyro
         ref = self.reference_side()
         if ref is None or dt <= 0.0:
             return
@@ -167,6 +198,42 @@ class StrutCore:
             return Side.UPPER
         return None
 
+    def can_hold(self, side: Side) -> bool:
+        """Whether ``side``'s magnets are low enough to hold on a node (Sec. II-A)."""
+        return self.sides[side].height_est < self.spec.magnet_release_height
+
+    def can_capture(self, side: Side) -> bool:
+        """Whether ``side``'s magnets are low enough to be pulled onto a node."""
+        return self.sides[side].height_est <= self.spec.magnet_capture_height + 1e-9
+
+    def _release(self, now: float, side: Side, why: str) -> None:
+        """Forget ``side``'s attachment (its node, track, the node's last report); the strut
+        filter restarts if it was referenced there, the yaw filter in any case."""
+        st = self.sides[side]
+        if st.node is None:
+            return
+        self.released.append((now, side, st.node, why))
+        del self.released[:-50]
+        was_ref = self.reference_side() is side
+        st.node, st.track_id = None, None
+        st.node_q, st.p_n, st.p_t = None, None, -math.inf
+        st.target = None
+        if was_ref:
+            self.filter.reset(None)
+            self.q_h_s = None
+        self.yaw = YawFilter()
+        self.yaw_diff = None
+
+    def _check_attachments(self, now: float) -> None:
+        """Drop attachments the strut's own evidence contradicts (see the module docstring)."""
+        for side, st in self.sides.items():
+            if st.node is None:
+                continue
+            if not self.can_hold(side):
+                self._release(now, side, f"magnets retracted to {st.height_est * 1e3:.1f} mm")
+            elif now - st.p_t > self.stale_after:
+                self._release(now, side, f"no report from {st.node} for {self.stale_after:g} s")
+
     # ------------------------------------------------------------------ identification
     def tilt(self) -> float | None:
         """Angle (rad) between the strut z axis and the vertical, from the accelerometer."""
@@ -179,7 +246,10 @@ class StrutCore:
 
     def fits(self, req: pm.IdentifyRequest, side: Side) -> bool:
         """Does ``side``'s connector fit the broadcast (Fig. 6)?  Lower: z_S = z_est_h; upper:
-        z_S = -z_est_h (Sec. IV-A); only the tilt is observable here."""
+        z_S = -z_est_h (Sec. IV-A); only the tilt is observable here.  A side whose magnets are
+        lifted beyond capture is on no node, so it fits no track."""
+        if not self.can_capture(side):
+            return False
         t = self.tilt()
         if t is None:
             return False
@@ -187,8 +257,12 @@ class StrutCore:
         want = math.acos(max(-1.0, min(1.0, zz)))
         return abs(t - want) <= req.tolerance_rad
 
-    def _start_encoding(self, now: float, side: Side, request_id: int) -> None:
+    def _start_encoding(
+        self, now: float, side: Side, request_id: int, node: pm.ModuleId | None = None
+    ) -> None:
         st = self.sides[side]
+        if node is not None:
+            st.asked_by.add(node)
         if st.encoder is None:
             st.encoder = BitEncoder(
                 self.strut_id, side, self.fmt, rest_height=st.height_cmd, repeats=self.repeats
@@ -211,6 +285,7 @@ class StrutCore:
 
     def _stop_encoding(self, side: Side) -> None:
         self.sides[side].encoder = None
+        self.sides[side].asked_by.clear()
 
     def on_message(self, now: float, src: pm.ModuleId, msg: pm.Message) -> pm.CommandAck | None:
         """Handle a message; for commands returns the ack to send back.  Commands and
@@ -231,7 +306,7 @@ class StrutCore:
                 if st.node is not None:
                     continue  # already identified on a node
                 if self.fits(msg, side):
-                    self._start_encoding(now, side, msg.request_id)
+                    self._start_encoding(now, side, msg.request_id, msg.node)
             return None
         if isinstance(msg, pm.BitStreamStop):
             for side in Side if msg.side is None else (msg.side,):
@@ -243,24 +318,42 @@ class StrutCore:
             for t in msg.tracks:
                 if t.strut_id == self.strut_id and t.side is not None:
                     st = self.sides[t.side]
-                    st.node_q, st.node_w = msg.q_h_n, msg.omega_n
-                    st.p_n, st.p_t = t.p_n, now
                     if st.node is None:
+                        # the node decoded this side's frame: believed only from a node whose
+                        # track this side is answering, with its magnets down (else a garbage
+                        # frame naming this strut would attach it; the coordinator decides)
+                        if st.encoder is None or src not in st.asked_by:
+                            continue
+                        if not self.can_capture(t.side):
+                            continue  # lifted off: the node still sees the magnets
                         st.node, st.track_id = src, t.track_id
                         self._stop_encoding(t.side)
+                    elif st.node != src:
+                        continue  # a stale track of a node this side left
+                    st.node_q, st.node_w = msg.q_h_n, msg.omega_n
+                    st.p_n, st.p_t = t.p_n, now
             return None
         if isinstance(msg, pm.AttachSide):
             st = self.sides[msg.side]
+            if msg.node is None:
+                self._release(now, msg.side, "the coordinator says detached")
+                return pm.CommandAck(msg.command_id or 1)
+            if not self.can_hold(msg.side):
+                return pm.CommandAck(
+                    msg.command_id or 1, pm.AckStatus.REJECTED, "magnets retracted: not attached"
+                )
             if st.node != msg.node:
                 self.filter.reset(None)
+                st.p_t = now  # the stale timer starts now
             st.node, st.track_id = msg.node, msg.track_id
-            if msg.node is not None:
-                self._stop_encoding(msg.side)
+            self._stop_encoding(msg.side)
             return pm.CommandAck(msg.command_id or 1)
         if isinstance(msg, pm.MagnetHeight):
             if not self.spec.magnet_height_min <= msg.height_m <= self.spec.magnet_height_max:
                 return pm.CommandAck(msg.command_id or 1, pm.AckStatus.REJECTED, "out of range")
             self.sides[msg.side].height_cmd = msg.height_m
+            self._stop_encoding(msg.side)  # an operator's height wins over a bit frame
+            self.sides[msg.side].height_cmd_id = msg.command_id
             return pm.CommandAck(msg.command_id or 1)
         if isinstance(msg, pm.VehicleTarget):
             ref = self.reference_side()
@@ -271,7 +364,7 @@ class StrutCore:
             if msg.frame is not pm.TargetFrame.H:
                 return pm.CommandAck(msg.command_id or 1, pm.AckStatus.UNSUPPORTED, "frame N")
             st = self.sides[msg.side]
-            st.target = msg.target
+            st.target, st.target_cmd = msg.target, msg.command_id
             st.target_heading = None
             if msg.heading is not None:
                 e1, e2 = tangent_basis(np.asarray(msg.target, dtype=np.float64))
@@ -305,10 +398,19 @@ class StrutCore:
     def lifter_targets(self, now: float) -> dict[Side, float]:
         """Magnet height target (m) per side: the bit schedule while encoding, else the command."""
         out = {}
+        dt = 0.0 if self._last_lift is None else max(0.0, now - self._last_lift)
+        self._last_lift = now
+        step = self.spec.lifter_speed * dt
         for side, st in self.sides.items():
             if st.encoder is not None and not st.encoder.active:
                 st.encoder = None  # the requested repetitions were sent
             out[side] = st.encoder.target_height(now) if st.encoder else st.height_cmd
+            # the lifter's own model: towards the target at the rated speed (Table I)
+            st.height_est += min(max(out[side] - st.height_est, -step), step)
+            if st.height_cmd_id and abs(st.height_est - st.height_cmd) < 1e-7:
+                self.done.append((now, st.height_cmd_id))  # MagnetHeight carried out
+                st.height_cmd_id = 0
+        self._check_attachments(now)
         return out
 
     def wheel_targets(self, now: float) -> dict[Side, tuple[float, float]]:
@@ -325,13 +427,16 @@ class StrutCore:
                 if cmd.done:
                     st.target = None
                     self.targets_reached += 1
+                    self.done.append((now, st.target_cmd))
             else:
                 out[s] = (0.0, 0.0)
         return out
 
     def tick(self, now: float) -> None:
+        self._check_attachments(now)
         if now - self._last_rep >= self.report_interval:
             self._last_rep = now
+            self.done = [d for d in self.done if now - d[0] <= 5.0]
             flags = 0
             if self.sides[Side.LOWER].node is not None:
                 flags |= pm.StrutFlags.LOWER_ATTACHED
@@ -351,18 +456,23 @@ class StrutCore:
                         q_h_s=q,
                         flags=int(flags),
                         magnet_height=(
-                            self.sides[Side.LOWER].height_cmd,
-                            self.sides[Side.UPPER].height_cmd,
+                            self.sides[Side.LOWER].height_est,
+                            self.sides[Side.UPPER].height_est,
                         ),
                         yaw_diff=self.yaw_diff,
                         attached=(self.sides[Side.LOWER].node, self.sides[Side.UPPER].node),
                         wheel_speed=(float(ws[0]), float(ws[1]), float(ws[2]), float(ws[3])),
+                        done=tuple(c for _, c in self.done[-8:]),
                     ),
                 )
             )
         if now - self._last_hb >= self.heartbeat_interval:
             self._last_hb = now
-            self.outbox.append((self.coordinator, self.health.heartbeat(now - self._t0, 0.0)))
+            if now - self._rate_t >= 1.0:
+                self.filter_hz = self._imu_n / (now - self._rate_t)
+                self._imu_n, self._rate_t = 0, now
+            hb = self.health.heartbeat(now - self._t0, self.filter_hz)
+            self.outbox.append((self.coordinator, hb))
 
     def drain(self) -> list[Out]:
         out, self.outbox = self.outbox, []

@@ -107,6 +107,19 @@ def run(args: argparse.Namespace) -> int:
         ),
     )
 
+    import logging
+
+    logging.getLogger("freesn.coordinator").info(
+        "coordinator from %s: listen %s, key %s, epoch %d (%s)%s%s",
+        args.config,
+        ":".join(map(str, c["listen"])),
+        key.fingerprint(),
+        epoch,
+        c["epoch_file"] or "wall clock",
+        f", viz ws://{args.viz_host}:{args.viz}" if args.viz is not None else "",
+        f", recording {args.record}" if args.record else "",
+    )
+
     async def main() -> None:
         svc = CoordinatorService(key, epoch, c["listen"], core=core)
         from .viz import start_tools  # --viz / --record (the 'viz' extra, imported if asked)

@@ -14,6 +14,13 @@ each signed for that module's own id, so the MAC binds the receiver.  The coordi
 every module it hears from (SPEC.md section 5: C -> N,S every 0.5 s), so an agent notices a lost
 coordinator and a stale address of the coordinator is corrected within one heartbeat.
 
+Logging (logger ``freesn.coordinator``): the core's events (:attr:`CoordinatorCore.events`:
+modules up and down, identification results, connectors leaving, refused edges) are forwarded as
+one INFO line each after every tick and received message (``t=`` seconds since the socket was
+bound); a fusion failure is one WARNING (then
+one line per further failure only when its text changes); the first fusion after failures says
+it recovered; a tick arriving more than three periods late is an overload WARNING (rate-limited).
+
 Bind address: ``listen`` defaults to ``127.0.0.1:7600`` (nothing outside the laptop reaches it);
 a deployment binds the address of the swarm's WiFi interface, not the wildcard (SPEC.md,
 Security considerations).  The peer table persists next to the epoch file (SPEC.md section 4.3).
@@ -21,17 +28,21 @@ Security considerations).  The peer table persists next to the epoch file (SPEC.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from typing import Any
 
+from freesn_agent.device_log import RateLimited
 from freesn_agent.sdnotify import Notifier
 from freesn_agent.service import Dest, ServiceShell
 from protocol import messages as pm
 from protocol.faults import FaultConfig
-from protocol.link import Event, PeerDown, PeerUp, Received
+from protocol.link import CommandAcked, CommandFailed, Event, PeerDown, PeerUp, Received
 from protocol.signing import KeyRing, SwarmKey
 
 from .core import CoordinatorCore, Out
+
+log = logging.getLogger("freesn.coordinator")
 
 #: peers the coordinator heartbeats (modules; clients only ask)
 _MODULES = (pm.ModuleKind.NODE, pm.ModuleKind.STRUT)
@@ -68,17 +79,64 @@ class CoordinatorService(ServiceShell):
         #: observers (freesn_coordinator.record.Recorder): ``received(now, ev)`` with every
         #: authentic message before the core sees it, ``ticked(now)`` after every core tick
         self.observers: list[Any] = []
+        self._last_event: tuple[float, str] | None = None
+        self._fusion_errors = 0
+        self._fusion_runs = 0
+        self._fusion_error_text = ""
+        self._last_tick: float | None = None
+        self._t_bound = 0.0  # the event times logged are seconds since the socket was bound
+        self._late = RateLimited(log)
         self.every("tick", tick_hz, self._tick)
 
     def _tick(self, now: float) -> None:
+        period = 1.0 / self.tick_hz
+        if self._last_tick is not None and now - self._last_tick > 3.0 * period:
+            self._late.hit(
+                now,
+                "coordinator cannot keep its %g Hz tick: %.2f s between ticks (overload)",
+                self.tick_hz,
+                now - self._last_tick,
+            )
+        self._last_tick = now
         self.core.tick(now)
         for o in self.observers:
             o.ticked(now)
+        self.forward_events()
+        self._log_fusion()
+
+    def forward_events(self) -> int:
+        """Log the core's events not logged yet (one INFO line each); returns how many.  The
+        core keeps its last 200 events: the newest one already logged is found by identity."""
+        ev = self.core.events
+        if not ev or ev[-1] is self._last_event:
+            return 0
+        k = len(ev)
+        while k > 0 and ev[k - 1] is not self._last_event:
+            k -= 1
+        for t, text in ev[k:]:
+            log.info("%s (t=%.2f s)", text, t - self._t_bound)
+        self._last_event = ev[-1]
+        return len(ev) - k
+
+    def _log_fusion(self) -> None:
+        core = self.core
+        n = core.fusion_errors
+        if n > self._fusion_errors:
+            text = core.last_fusion_error
+            if text != self._fusion_error_text:
+                log.warning("fusion failed (%d failures in all): %s", n, text)
+            self._fusion_error_text = text
+        elif self._fusion_error_text and core.fusion_runs > self._fusion_runs:
+            log.info("fusion recovered (%d runs, %d failures in all)", core.fusion_runs, n)
+            self._fusion_error_text = ""
+        self._fusion_errors = n
+        self._fusion_runs = core.fusion_runs
 
     def outgoing(self) -> list[Out]:
         return self.core.drain()
 
     def on_bound(self, now: float) -> None:
+        self._t_bound = now
         assert self.endpoint is not None
         self.endpoint.link.set_health(pm.Health(pm.HealthStatus.OK))
 
@@ -101,7 +159,9 @@ class CoordinatorService(ServiceShell):
             o.received(now, ev)
         if isinstance(ev.message, pm.StatusQuery) and self.endpoint is not None:
             self.core.link_drops = self.endpoint.link.drops()
-        return self.core.on_message(now, ev.src, ev.message, ev.epoch)
+        ack = self.core.on_message(now, ev.src, ev.message, ev.epoch)
+        self.forward_events()
+        return ack
 
     def on_link_event(self, now: float, ev: Event) -> None:
         assert self.endpoint is not None
@@ -111,3 +171,6 @@ class CoordinatorService(ServiceShell):
             self.endpoint.poke()
         elif isinstance(ev, PeerDown):
             link.remove_heartbeat(ev.peer)
+        elif isinstance(ev, CommandAcked | CommandFailed):  # the behaviour runner's commands
+            ack = ev.ack if isinstance(ev, CommandAcked) else None
+            self.core.on_command_result(now, ev.peer, ev.command.command_id, ack)

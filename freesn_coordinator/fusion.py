@@ -32,9 +32,10 @@ with per-strut ``weights`` (e.g. filter variances) it is the minimum spanning tr
 from __future__ import annotations
 
 import weakref
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import networkx as nx
 import numpy as np
@@ -42,6 +43,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from freesn_agent import quat
+from freesn_agent.ids import Side
 from freesn_agent.spec import SPEC, ModuleSpec
 
 from .topology import NodeKey, Topology, TopologyError, is_virtual
@@ -61,6 +63,7 @@ __all__ = [
     "build_plan",
     "fuse",
     "plan_for",
+    "unfit_struts",
 ]
 
 
@@ -322,12 +325,34 @@ def build_plan(
     """
     prefs = list(roots)
     groups = []
+    g = topology.graph
     for grp in topology.groups():
         root = next((r for r in prefs if r in grp), None)
         if root is None:
             root = topology.default_root(grp)
-        groups.append(_group_plan(topology, grp, root, weights))
+        if weights is not None:
+            groups.append(_group_plan(topology, grp, root, weights))
+            continue
+        # a group's breadth-first plan is a function of its root and its struts (id, lower
+        # vertex, upper vertex) alone: the tree visits neighbours by strut id, chords are
+        # sorted.  So the plan of a group that did not change is reused across topology
+        # versions and copies (a coordinator's 𝔾 changes one group at a time).
+        key = (root, tuple(sorted((k, u, v) for u in grp for _, v, k in g.out_edges(u, keys=True))))
+        gp = _GROUP_PLANS.get(key)
+        if gp is None:
+            gp = _group_plan(topology, grp, root, None)
+            if len(_GROUP_PLANS) >= _GROUP_PLANS_MAX:
+                _GROUP_PLANS.popitem(last=False)
+            _GROUP_PLANS[key] = gp
+        else:
+            _GROUP_PLANS.move_to_end(key)
+        groups.append(gp)
     return FusionPlan(version=topology.version, groups=tuple(groups))
+
+
+#: breadth-first group plans by (root, struts), least recently used dropped first
+_GROUP_PLANS: OrderedDict[tuple[Any, ...], GroupPlan] = OrderedDict()
+_GROUP_PLANS_MAX = 4096
 
 
 _PLAN_CACHE: weakref.WeakKeyDictionary[Topology, tuple[int, tuple[int, ...], FusionPlan]] = (
@@ -359,6 +384,30 @@ class GroupArrays:
     reach_upper: F64  # (S,) m
     q_h_s_cov: F64 | None = None  # (S, 3, 3) rad², NaN where a strut has none; None: no strut has
     yaw_var: F64 | None = None  # (S,) rad², NaN where a strut has none; None: no strut has
+
+
+def unfit_struts(topology: Topology, est: ModuleEstimates) -> dict[int, str]:
+    """The struts of ``topology`` whose estimates :func:`gather` would refuse, with the reason:
+    no orientation estimate, one that refers to a node the strut is not attached to (a strut
+    whose AttachSide is still on its way), or no yaw difference ψ for a two-ended strut.
+    O(struts); leaving them out (``topology.without``) lets the rest of 𝔾 fuse."""
+    out: dict[int, str] = {}
+    q_h_s, yaw = est.q_h_s, est.yaw_diff
+    for sid in topology.struts():
+        lo, up = topology.attachment(sid, Side.LOWER), topology.attachment(sid, Side.UPPER)
+        pair = q_h_s.get(sid)
+        if pair is None:
+            out[sid] = f"q_h_s: no strut orientation estimate for strut {sid}"
+        elif pair[0] is None or (pair[0] != lo and pair[0] != up):
+            out[sid] = (
+                f"q_h_s: strut {sid} estimate refers to node {pair[0]!r}, "
+                "which it is not attached to"
+            )
+        elif lo is not None and up is not None:
+            v = yaw.get(sid)
+            if v is None or v != v:  # missing or NaN
+                out[sid] = f"yaw_diff: no yaw difference estimate for strut {sid}"
+    return out
 
 
 def gather(plan: GroupPlan, est: ModuleEstimates, spec: ModuleSpec = SPEC) -> GroupArrays:

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from freesn_agent import quat
+from freesn_agent.identify import DEFAULT_FORMAT
 from freesn_agent.ids import Side
 from protocol import messages as pm
 
@@ -53,8 +54,10 @@ class Identifier:
     search_radius: float = 0.03  # m
     search_angle: float = math.radians(15.0)
     bit_rate: float = 2.0
-    frame_bits: int = 15
+    frame_bits: int = DEFAULT_FORMAT.n_bits
     pending: dict[tuple[int, int], Pending] = field(default_factory=dict)
+    #: request id -> (node, track, last sent): what a strut's BitStreamStart answers
+    sent: dict[int, tuple[int, int, float]] = field(default_factory=dict)
     _next_id: int = 1
     searched: int = 0
     #: open tracks covered, summed over rounds (one per track per round)
@@ -66,6 +69,11 @@ class Identifier:
     def forget_node(self, node: int) -> None:
         for k in [k for k in self.pending if k[0] == node]:
             del self.pending[k]
+
+    def asked_node(self, request_id: int) -> int | None:
+        """The node whose track request ``request_id`` was about (None: never sent)."""
+        got = self.sent.get(request_id)
+        return None if got is None else got[0]
 
     def resolved(self, node: int, track_id: int) -> Pending | None:
         return self.pending.pop((node, track_id), None)
@@ -155,6 +163,10 @@ class Identifier:
         for p in tracks:
             p.last_sent = now
             p.sent += 1
+            self.sent[p.request_id] = (p.node, p.track_id, now)
+        if len(self.sent) > 4096:  # forget requests nobody can still be answering
+            for rid in [r for r, v in self.sent.items() if now - v[2] > 300.0]:
+                del self.sent[rid]
         self.broadcasts += len(tracks)
         self.datagrams += len(out)
         return out

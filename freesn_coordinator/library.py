@@ -14,10 +14,20 @@ and a sequence of parameterised meta-tasks.  The coordinator
    elapses); a step that exceeds its timeout fails the behaviour.
 
 Meta-tasks (``kind``): ``vehicle`` (drive a connector to a unit-vector target in its node's H or N
-frame, optional heading — Sec. V-A controller), ``magnet`` (magnet height, m), ``drive`` (raw wheel
-speeds for a duration), ``wait`` (seconds), ``sync`` (barrier).  The sequencer emits
-:class:`CommandIntent` objects; the daemon turns them into protocol commands and reports completion
-with :meth:`Sequencer.task_done`.
+frame, optional heading — Sec. V-A controller), ``hinge`` (turn the strut about the hinge line
+``axis`` through its node until its vehicle is at ``target``, both unit vectors in the node's H or
+N frame, or by ``angle_deg`` open-loop; optional ``rate_deg_s``: align the vehicle's x axis
+normal to the hinge, then constant Eq. 26 wheel speeds — :mod:`freesn_agent.control.hinge`; for
+a triangle turning about an edge, Fig. 18, or a node rolling under a strut, Fig. 17), ``magnet``
+(magnet height, m), ``drive`` (raw wheel speeds for a duration), ``wait`` (seconds), ``sync``
+(barrier), and the two configuration changes
+(Fig. 17, 18): ``connect`` (strut side + behaviour node: done once the coordinator's topology has
+that edge, i.e. once it is re-identified like any new connection) and ``disconnect`` (strut side:
+done once the edge is gone).  A configuration change is made by the tasks before it (a magnet or
+vehicle task); the ``connect``/``disconnect`` task is the wait for it, so the step after the
+``sync`` that follows it starts only on the new topology.  The sequencer emits
+:class:`CommandIntent` objects; the runner (:mod:`freesn_coordinator.behave`) turns them into
+protocol commands and reports completion with :meth:`Sequencer.task_done`.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from typing import Any
 import networkx as nx
 from networkx.algorithms import isomorphism
 
+from freesn_agent.errors import ConfigError
 from freesn_agent.ids import Side
 from freesn_agent.schema import Checker, read_toml
 
@@ -50,15 +61,29 @@ __all__ = [
     "load_behaviour",
     "load_library",
     "match",
+    "mismatch",
 ]
 
-TASK_KINDS = ("vehicle", "magnet", "drive", "wait", "sync")
+TASK_KINDS = ("vehicle", "hinge", "magnet", "drive", "wait", "sync", "connect", "disconnect")
 _TASK_KEYS: dict[str, set[str]] = {
     "vehicle": {"kind", "strut", "side", "target", "frame", "heading", "timeout_s"},
+    "hinge": {
+        "kind",
+        "strut",
+        "side",
+        "target",
+        "angle_deg",
+        "axis",
+        "rate_deg_s",
+        "frame",
+        "timeout_s",
+    },
     "magnet": {"kind", "strut", "side", "height_m", "timeout_s"},
     "drive": {"kind", "strut", "side", "left_rad_s", "right_rad_s", "duration_s"},
     "wait": {"kind", "seconds"},
     "sync": {"kind", "timeout_s"},
+    "connect": {"kind", "strut", "side", "node", "timeout_s"},
+    "disconnect": {"kind", "strut", "side", "timeout_s"},
 }
 
 
@@ -119,7 +144,22 @@ class Behaviour:
         return [s for s in out if s]
 
 
-def _parse_task(v: Checker, i: int, raw: Any, struts: set[str]) -> Task:
+def _unit_vector(v: Checker, raw: Any, where: str) -> tuple[float, ...]:
+    vec = v.vector(raw, where)
+    norm = math.sqrt(float(vec @ vec))
+    if norm < 1e-9:
+        raise v.err(where, "must not be the zero vector")
+    return tuple(float(x) / norm for x in vec)
+
+
+def _frame(v: Checker, raw: Any, where: str) -> str:
+    frame = v.string(raw.get("frame", "H"), f"{where}.frame").upper()
+    if frame not in ("H", "N"):
+        raise v.err(f"{where}.frame", "must be 'H' or 'N'")
+    return frame
+
+
+def _parse_task(v: Checker, i: int, raw: Any, struts: set[str], nodes: tuple[str, ...]) -> Task:
     where = f"task[{i}]"
     raw = v.table(raw, where, required={"kind"})
     kind = v.string(raw["kind"], f"{where}.kind", choices=TASK_KINDS)
@@ -136,19 +176,37 @@ def _parse_task(v: Checker, i: int, raw: Any, struts: set[str]) -> Task:
     strut = v.string(raw["strut"], f"{where}.strut")
     if strut not in struts:
         raise v.err(f"{where}.strut", f"{strut!r} is not a strut of the configuration")
-    side = v.side(raw["side"].lower() if isinstance(raw["side"], str) else None, f"{where}.side")
-    if kind == "vehicle":
+    side_raw = raw["side"]
+    side = v.side(side_raw.lower() if isinstance(side_raw, str) else side_raw, f"{where}.side")
+    if kind == "connect":
+        v.table(raw, where, required={"node"})
+        node = v.string(raw["node"], f"{where}.node")
+        if node not in nodes:
+            raise v.err(f"{where}.node", f"{node!r} is not a node of the configuration")
+        params["node"] = node
+    elif kind == "vehicle":
         v.table(raw, where, required={"target"})
-        tgt = v.vector(raw["target"], f"{where}.target")
-        norm = math.sqrt(float(tgt @ tgt))
-        if norm < 1e-9:
-            raise v.err(f"{where}.target", "must not be the zero vector")
-        params["target"] = tuple(float(x) / norm for x in tgt)
-        params["frame"] = v.string(raw.get("frame", "H"), f"{where}.frame").upper()
-        if params["frame"] not in ("H", "N"):
-            raise v.err(f"{where}.frame", "must be 'H' or 'N'")
+        params["target"] = _unit_vector(v, raw["target"], f"{where}.target")
+        params["frame"] = _frame(v, raw, where)
         if "heading" in raw:  # the file gives degrees
             params["heading"] = math.radians(v.number(raw["heading"], f"{where}.heading"))
+    elif kind == "hinge":
+        v.table(raw, where, required={"axis"})
+        params["axis"] = _unit_vector(v, raw["axis"], f"{where}.axis")
+        params["frame"] = _frame(v, raw, where)
+        if ("target" in raw) == ("angle_deg" in raw):
+            raise v.err(where, "a hinge task needs either target or angle_deg")
+        if "target" in raw:
+            t, u = _unit_vector(v, raw["target"], f"{where}.target"), params["axis"]
+            if abs(sum(a * b for a, b in zip(t, u, strict=True))) > math.cos(math.radians(5.0)):
+                raise v.err(f"{where}.axis", "is within 5 degrees of the target: no turn about it")
+            params["target"] = t
+        else:  # the file gives degrees
+            ang = v.number(raw["angle_deg"], f"{where}.angle_deg", -3600.0, 3600.0)
+            params["angle"] = math.radians(ang)
+        if "rate_deg_s" in raw:
+            rate = v.number(raw["rate_deg_s"], f"{where}.rate_deg_s", 0.0, 60.0, open_lo=True)
+            params["rate"] = math.radians(rate)
     elif kind == "magnet":
         v.table(raw, where, required={"height_m"})
         params["height_m"] = v.number(raw["height_m"], f"{where}.height_m", -0.015, 0.010)
@@ -190,7 +248,9 @@ def parse_behaviour(data: MappingT[str, Any], source: str = "behaviour") -> Beha
     names = [s.name for s in struts]
     if len(set(names)) != len(names):
         raise v.err("configuration.struts", "has duplicate names")
-    tasks = tuple(_parse_task(v, i, t, set(names)) for i, t in enumerate(v.tables(doc, "task")))
+    tasks = tuple(
+        _parse_task(v, i, t, set(names), nodes) for i, t in enumerate(v.tables(doc, "task"))
+    )
     return Behaviour(
         name=name,
         description=v.string(head.get("description", ""), "behaviour.description"),
@@ -212,14 +272,30 @@ def load_behaviour(path: str | Path | Traversable, src: str | None = None) -> Be
     return parse_behaviour(read_toml(path, src), str(path) if src is None else src)
 
 
-def load_library(extra: Iterable[str | Path] = ()) -> list[Behaviour]:
-    """The shipped behaviours plus those in ``extra`` files, sorted by name."""
+def load_library(
+    extra: Iterable[str | Path] = (), errors: list[str] | None = None
+) -> list[Behaviour]:
+    """The shipped behaviours plus those in ``extra`` files, sorted by name.
+
+    A bad file raises its :class:`ConfigError` (naming the file, the task index and the key);
+    with ``errors`` given it is refused instead: left out, its error text appended there (the
+    coordinator daemon keeps running with the good files)."""
     out = []
+
+    def one(path: str | Path | Traversable, src: str | None) -> None:
+        try:
+            out.append(load_behaviour(path, src))
+        except ConfigError as exc:
+            if errors is None:
+                raise
+            errors.append(str(exc))
+
     root = resources.files("freesn_coordinator").joinpath("behaviours")
     for entry in sorted(root.iterdir(), key=lambda e: e.name):
         if entry.name.endswith(".toml"):
-            out.append(load_behaviour(entry, entry.name))
-    out += [load_behaviour(p) for p in extra]
+            one(entry, entry.name)
+    for p in extra:
+        one(p, None)
     return sorted(out, key=lambda b: b.name)
 
 
@@ -285,6 +361,27 @@ def match(behaviour: Behaviour, topology_graph: nx.MultiDiGraph) -> list[Mapping
     return [out[k] for k in sorted(out)]
 
 
+def _shape(g: nx.MultiGraph, degrees: bool) -> str:
+    real = [n for n, d in g.nodes(data=True) if not d["virtual"]]
+    free = g.number_of_nodes() - len(real)
+    out = f"{len(real)} nodes, {g.number_of_edges()} struts, {free} free"
+    if degrees:
+        out += f", degrees {sorted((int(g.degree(n)) for n in real), reverse=True)}"
+    return out
+
+
+def mismatch(behaviour: Behaviour, groups: Iterable[nx.MultiDiGraph]) -> str:
+    """Why ``behaviour`` matches none of ``groups`` (the topology's connected groups), for a
+    refusal: its shape (nodes, struts, free ends; node degrees when those agree) against each
+    group's, e.g. ``needs 4 nodes, 7 struts, 1 free; has 4 nodes, 6 struts, 0 free``."""
+    bg = behaviour.graph()
+    gs = [_group_graph(g) for g in groups]
+    if not gs:
+        return f"needs {_shape(bg, False)}; the topology has no strut"
+    same = any(_shape(g, False) == _shape(bg, False) for g in gs)
+    return f"needs {_shape(bg, same)}; has " + " / ".join(_shape(g, same) for g in gs)
+
+
 def candidates(
     library: Iterable[Behaviour], topology_graph: nx.MultiDiGraph
 ) -> list[tuple[Behaviour, list[Mapping]]]:
@@ -299,7 +396,9 @@ def candidates(
 
 @dataclass(frozen=True)
 class CommandIntent:
-    """A command the daemon should send: ``kind`` in vehicle/magnet/drive, on actual modules."""
+    """A command the runner should send (``kind`` vehicle / magnet / drive) or a topology change
+    to wait for (``connect``, ``params["node"]`` the actual node id / ``disconnect``), on actual
+    modules."""
 
     task_index: int
     kind: str
@@ -355,7 +454,8 @@ class Sequencer:
             return []
         if self.state == "running" and (self._pending or now < self._wait_until):
             if now - self._step_started > self._timeout(self._steps[self._step]):
-                self.fail(f"step {self._step} timed out waiting for tasks {sorted(self._pending)}")
+                limit = self._timeout(self._steps[self._step])
+                self.fail(f"timed out after {limit:g} s waiting for tasks {sorted(self._pending)}")
             return []
         self.state = "running"
         self._step += 1
@@ -383,6 +483,8 @@ class Sequencer:
             side = self.mapping.actual_side(t.strut, t.side)
             params = dict(t.params)
             params.pop("timeout_s", None)
+            if t.kind == "connect":
+                params["node"] = self.mapping.nodes[str(t.params["node"])]
             intents.append(CommandIntent(t.index, t.kind, strut_id, side, params))
             if t.kind != "drive":
                 self._pending.add(t.index)

@@ -34,9 +34,13 @@ the wall clock).  The ``freesn`` metadata record holds the core's settings (for 
 replay), the recording's source and its versions.
 
 Cost (``bench/bench_record.py``: about a tenth of the coordinator's own CPU at fig9 rates):
-:meth:`Recorder.received` only queues; the queue is written at the next tick, each datagram
-through a per-type compiled converter (:func:`datagram_converter`), ``orjson`` and the Foxglove
-SDK's MCAP writer (``foxglove.open_mcap``, own ``foxglove.Context``, lz4 chunks) — a few µs a
+:meth:`Recorder.received` only queues; the queue (datagrams and ticks) is written at every
+fusion and at least every ``flush_s`` (0.5 s): one warm batch of ~120 datagrams instead of a
+cache-cold one per tick: the recorder's share of the coordinator's CPU on the wall clock at
+fig9 rates went from 12.6 % (a write per tick) to 8.8 % (bench, 40 s, two passes each: 7.2 and
+10.4 %; the machine's load swings it).  Each datagram goes through a per-type compiled converter
+(:func:`datagram_converter`), ``orjson`` and the Foxglove SDK's MCAP writer
+(``foxglove.open_mcap``, own ``foxglove.Context``, lz4 chunks) — a few µs a
 datagram.  ``foxglove`` and ``orjson`` are the ``viz`` extra.  A recording is finished by
 :meth:`Recorder.close` (the services call it on SIGTERM/SIGINT); a killed process leaves it
 unreadable.
@@ -391,6 +395,7 @@ class Recorder:
         scene: bool = True,
         scene_every: int = 4,
         meta: dict[str, str] | None = None,
+        flush_s: float = 0.5,
     ) -> None:
         fx, self._orjson = _imports()
         self._fx = fx
@@ -411,7 +416,12 @@ class Recorder:
         self.scene = None
         self.scene_every = max(1, int(scene_every))
         self._fusions = 0
-        self._queue: list[tuple[int, float, Received]] = []
+        #: inputs not written yet: (seq, time, event; None for a tick)
+        self._queue: list[tuple[int, float, Received | None]] = []
+        #: the queue is written at most every ``flush_s`` s of the service clock and at every
+        #: fusion: one warm batch instead of a cold one per tick (bench/bench_record.py)
+        self.flush_s = float(flush_s)
+        self._flushed_at: float | None = None
         if scene:
             from .viz import VizPublisher
 
@@ -476,10 +486,16 @@ class Recorder:
             self._queue.append((self.seq, now, ev))
 
     def _write_queue(self) -> None:
-        """Write the queued datagrams (the hot path: a few µs each)."""
+        """Write the queued datagrams and ticks, in order (the hot path: a few µs each)."""
         queue, self._queue = self._queue, []
         dumps, rxs, wall0, t0 = self._orjson.dumps, self._rx, self._wall0, self._t0
+        tick_log = self._tick.base.log
         for seq, now, ev in queue:
+            if ev is None:  # a tick
+                if t0 is None:
+                    t0 = self._t0 = now
+                tick_log(dumps({"seq": seq, "t": now}), wall0 + int((now - t0) * 1e9))
+                continue
             rx = rxs.get(type(ev.message))
             if rx is None:
                 cls = type(ev.message)
@@ -496,15 +512,21 @@ class Recorder:
             rx[0](data, wall0 + int((now - t0) * 1e9))
 
     def ticked(self, now: float) -> None:
-        """After a core tick: the queued datagrams, the tick, and the estimates when the tick
-        fused (the live view's channels every ``scene_every`` fusions)."""
+        """After a core tick: the tick is queued; the queue is written every ``flush_s`` s and
+        when the tick fused, then the estimates (the live view's channels every
+        ``scene_every`` fusions)."""
         if self.closed:
             return
-        self._write_queue()
         self.seq += 1
-        self._write(self._tick, {"seq": self.seq, "t": now}, now)
+        self._queue.append((self.seq, now, None))
         core = self.core
-        if core is None or core.fusion_runs == self._fusion_runs:
+        fused = core is not None and core.fusion_runs != self._fusion_runs
+        if self._flushed_at is None:
+            self._flushed_at = now
+        if fused or now - self._flushed_at >= self.flush_s:
+            self._write_queue()
+            self._flushed_at = now
+        if not fused:
             return
         self._fusion_runs = core.fusion_runs
         topo, poses = estimate_records(core, self.seq, now)

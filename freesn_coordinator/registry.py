@@ -29,6 +29,7 @@ class ModuleEntry:
     detail: str = ""
     #: its link drops by reason, from its last heartbeat
     drops: tuple[int, ...] = ()
+    loop_hz: float = 0.0
 
 
 #: the liveness timeout of SPEC.md section 5 (three 0.5 s heartbeat periods)
@@ -49,6 +50,8 @@ class Registry:
             self.modules[module] = ModuleEntry(module, now, now, epoch=epoch)
             return True
         e.last_seen = now
+        if e.alive and (not epoch or epoch == e.epoch):
+            return False  # the common case: alive, same epoch
         back = not e.alive or (epoch and e.epoch and epoch != e.epoch)
         e.epoch = epoch or e.epoch
         e.alive = True
@@ -58,6 +61,7 @@ class Registry:
         e = self.modules.get(module)
         if e is not None:
             e.status, e.faults, e.errors, e.detail = h.status, h.faults, h.errors, h.detail
+            e.loop_hz = h.loop_hz
             e.drops = drops
 
     def expire(self, now: float) -> list[pm.ModuleId]:
@@ -88,6 +92,10 @@ class Registry:
                 e.faults,
                 e.epoch,
                 min(sum(e.drops), 0xFFFF_FFFF),
+                e.loop_hz,
+                e.errors,
+                e.detail,
+                tuple(min(d, 0xFFFF_FFFF) for d in e.drops),
             )
             for e in sorted(self.modules.values(), key=lambda e: e.module)
         ]

@@ -5,8 +5,24 @@ and collects one snapshot's ``StateSnapshot`` chunks with
 :class:`protocol.status.SnapshotCollector`: the first answer is chunk 0 (it carries the
 snapshot id the coordinator issued to this client), then the client asks for the missing chunks,
 at most 64 per query, the coordinator answering 16 at a time; chunks of another snapshot id are
-never mixed in.  Then it prints the modules (with their link drops), the topology, the poses and
-the coordinator's own link drops.
+never mixed in.  Then it prints the modules as a table (state, health status and fault names,
+main-loop rate, errors, link drops by reason, last error text), the topology as a table (strut,
+lower node, upper node, how it was identified), the library behaviours that match it (or the one
+running), the poses and the coordinator's own link drops.  ``--json`` prints the same as one
+object; ``--watch`` re-asks every ``--interval`` s and redraws the terminal (``--count`` bounds
+the number of views, for scripts and tests).
+
+Three failures, each one line and exit status 2, so an operator knows what to fix:
+
+* **no answer** — nothing listens there (ICMP port unreachable: coordinator not running, wrong
+  address or port), or, off loopback, silence (firewall, or a wrong key: a coordinator drops a
+  query signed with another key without answering, so the two cannot be told apart remotely);
+* **not authentic** — datagrams came back but failed verification (``bad_tag`` /
+  ``unknown_key``), or a process listens on a loopback address (no ICMP error) but answered none
+  of the queries: the key file is not the swarm's key (the coordinator logs its key fingerprint
+  at start; ``freesn keygen`` prints it too);
+* **partial** — some chunks of the snapshot came, not all (lossy link, or rate-limited: raise
+  ``--timeout``).
 
 Bind address: by default the local address that routes to the coordinator (the loopback address
 for a loopback coordinator), never the wildcard: nothing but the coordinator's answers is
@@ -35,7 +51,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="local address to bind (default: the one that routes to the coordinator)",
     )
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print one JSON object per view")
+    p.add_argument("--watch", action="store_true", help="refresh the view every --interval seconds")
+    p.add_argument("--interval", type=float, default=1.0, help="--watch period, s (default 1)")
+    p.add_argument(
+        "--count", type=int, default=0, help="--watch: stop after this many views (0: never)"
+    )
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+def _listening(addr: tuple[str, int], bind: tuple[str, int], wait_s: float = 0.3) -> bool:
+    """Whether anything listens on UDP ``addr``: a *connected* socket sends one empty datagram
+    (a receiver counts it as truncated and drops it) and sees the ICMP port-unreachable answer
+    as ``ConnectionRefusedError`` (an unconnected socket, like the endpoint's, never does).
+    True also when the network gives no verdict (off loopback a firewall may eat both)."""
+    try:
+        info = socket.getaddrinfo(addr[0], addr[1], type=socket.SOCK_DGRAM)
+        family, _, _, _, sockaddr = info[0]
+        with socket.socket(family, socket.SOCK_DGRAM) as s:
+            s.bind((bind[0], 0))
+            s.connect(sockaddr)
+            s.settimeout(wait_s)
+            s.send(b"")
+            s.recv(1)
+    except ConnectionRefusedError:
+        return False
+    except OSError:
+        return True
+    return True
 
 
 def default_bind(addr: tuple[str, int]) -> tuple[str, int]:
@@ -60,6 +109,36 @@ def default_bind(addr: tuple[str, int]) -> tuple[str, int]:
     return (str(local), 0)
 
 
+class StatusError(ConfigError):
+    """``freesn status`` got no usable answer; ``kind`` is ``no_answer``, ``not_authentic`` or
+    ``partial`` (the message says which and what to do)."""
+
+    def __init__(self, kind: str, text: str) -> None:
+        super().__init__(text)
+        self.kind = kind
+
+
+#: the drop reasons that mean "signed with another key" (protocol.errors.DROP_REASONS names)
+KEY_REASONS = ("bad_tag", "unknown_key")
+
+
+def fault_names(faults: int) -> list[str]:
+    """The names of the set bits of ``faults`` (``protocol.enums.Fault``), in bit order; an
+    unknown bit as ``bit<k>``."""
+    from protocol.enums import Fault
+
+    out = [f.name or "" for f in Fault if faults & int(f)]
+    known = sum(int(f) for f in Fault)
+    out += [f"bit{k}" for k in range(32) if faults & ~known & (1 << k)]
+    return out
+
+
+def _drops(counts: Any) -> dict[str, int]:
+    from protocol.errors import DROP_REASONS
+
+    return {k: int(v) for k, v in zip(DROP_REASONS, counts, strict=False) if v}
+
+
 async def query(
     addr: tuple[str, int],
     key: Any,
@@ -67,7 +146,9 @@ async def query(
     client: int | None = None,
     bind: tuple[str, int] | None = None,
 ) -> dict[str, Any]:
-    """One status snapshot as a dict: ``modules``, ``edges``, ``poses``, ``root``, ``drops``."""
+    """One status snapshot as a dict: ``modules``, ``edges``, ``behaviours``, ``poses``,
+    ``root``, ``coordinator_link_drops``.  :class:`StatusError` if no complete authentic
+    answer came within ``wait_s`` seconds."""
     from protocol import messages as pm
     from protocol.aio import open_endpoint
     from protocol.errors import DROP_REASONS
@@ -94,11 +175,45 @@ async def query(
                 col.add(ev.message)
                 if not col.done and not col.awaiting:
                     ep.send(col.query(), addr, coord)
+        drops = dict(zip(DROP_REASONS, link.drops(), strict=False))
     finally:
         ep.close()
         await ep.wait_closed()
+    where = f"--coordinator {addr[0]}:{addr[1]}"
     if not col.done:
-        raise ConfigError(f"--coordinator {addr[0]}:{addr[1]}: no complete answer in {wait_s} s")
+        if col.chunks:
+            raise StatusError(
+                "partial",
+                f"{where}: partial answer: {len(col.chunks)} of {col.count} chunks in {wait_s} s "
+                "(a lossy link or the coordinator's rate limit: retry, or raise --timeout)",
+            )
+        bad = sum(drops.get(r, 0) for r in KEY_REASONS)
+        fp = getattr(key, "fingerprint", lambda: "?")()
+        if bad:
+            raise StatusError(
+                "not_authentic",
+                f"{where}: {bad} answers not authentic ({', '.join(KEY_REASONS)}): wrong key? "
+                f"--key has fingerprint {fp}; the coordinator logs its own at start",
+            )
+        if not col.chunks and not bad and not _listening(addr, bind or default_bind(addr)):
+            raise StatusError(
+                "no_answer",
+                f"{where}: no answer: nothing listens there (port unreachable): is the "
+                "coordinator running, and is the address right? (freesn swarm --realtime prints "
+                "its status command)",
+            )
+        if _is_loopback(addr[0]):  # ICMP is reliable on loopback: a process got our queries
+            raise StatusError(
+                "not_authentic",
+                f"{where}: a process listens there but accepted none of {col.query_id} queries "
+                f"in {wait_s} s: wrong key? (a coordinator drops queries signed with another "
+                f"key; --key has fingerprint {fp}, the coordinator logs its own at start)",
+            )
+        raise StatusError(
+            "no_answer",
+            f"{where}: no answer in {wait_s} s: is the coordinator running at this address, "
+            f"not firewalled, and is --key (fingerprint {fp}) the swarm's key?",
+        )
     snap = col.merged()
     return {
         "root": None if snap.root is None else str(snap.root),
@@ -108,8 +223,13 @@ async def query(
                 "alive": m.alive,
                 "age_s": round(m.age_s, 2),
                 "status": m.status.name,
-                "faults": m.faults,
+                "faults": fault_names(m.faults),
+                "loop_hz": round(m.loop_hz, 1),
+                "errors": m.errors,
+                "last_error": m.detail,
                 "link_drops": m.drops,
+                "link_drops_by_reason": _drops(m.drops_by_reason),
+                "epoch": m.epoch,
             }
             for m in snap.modules
         ],
@@ -122,6 +242,18 @@ async def query(
             }
             for e in snap.edges
         ],
+        "behaviours": [
+            {
+                "name": b.name,
+                "phase": b.phase.name,
+                "step": b.step,
+                "steps": b.steps,
+                "elapsed_s": round(b.elapsed_s, 2),
+                "mappings": b.mappings,
+                "detail": b.detail,
+            }
+            for b in getattr(snap, "behaviours", ())
+        ],
         "poses": [
             {
                 "module": str(p.module),
@@ -130,41 +262,116 @@ async def query(
             }
             for p in snap.poses
         ],
-        "coordinator_link_drops": {
-            k: v for k, v in zip(DROP_REASONS, snap.drops, strict=False) if v
-        },
+        "coordinator_link_drops": _drops(snap.drops),
         "chunks": len(col.chunks),
         "queries": col.query_id,
     }
 
 
+def _table(head: list[str], rows: list[list[str]]) -> list[str]:
+    w = [max(len(h), *(len(r[k]) for r in rows)) if rows else len(h) for k, h in enumerate(head)]
+    fmt = "  ".join(f"{{:{n}s}}" for n in w)
+    return [("  " + fmt.format(*head)).rstrip()] + [("  " + fmt.format(*r)).rstrip() for r in rows]
+
+
+def render(st: dict[str, Any], where: str = "") -> str:
+    """The text view of a :func:`query` result."""
+    out: list[str] = []
+    mods = st["modules"]
+    alive = sum(m["alive"] for m in mods)
+    out.append(f"coordinator {where}: {alive}/{len(mods)} modules alive".replace("  ", " "))
+    rows = [
+        [
+            m["module"],
+            "up" if m["alive"] else "DOWN",
+            m["status"],
+            f"{m['age_s']:.1f}",
+            f"{m['loop_hz']:.1f}" if m["loop_hz"] else "-",
+            str(m["errors"]),
+            ",".join(m["faults"]) or "-",
+            ",".join(f"{k}={v}" for k, v in m["link_drops_by_reason"].items())
+            or (str(m["link_drops"]) if m["link_drops"] else "-"),
+            m["last_error"] or "-",
+        ]
+        for m in mods
+    ]
+    out += _table(
+        ["module", "link", "health", "age s", "loop Hz", "errors", "faults", "drops", "last error"],
+        rows,
+    )
+    out.append(f"topology ({len(st['edges'])} struts; lower -> upper):")
+    out += _table(
+        ["strut", "lower", "upper", "identified by"],
+        [
+            [str(e["strut"]), e["lower"] or "free", e["upper"] or "free", e["source"]]
+            for e in st["edges"]
+        ],
+    )
+    if st["behaviours"]:
+        out.append("behaviours:")
+        out += _table(
+            ["name", "phase", "step", "elapsed s", "detail"],
+            [
+                [
+                    b["name"],
+                    b["phase"],
+                    f"{b['step']}/{b['steps']}",
+                    f"{b['elapsed_s']:.1f}",
+                    b["detail"]
+                    or (f"{b['mappings']} mappings" if b["phase"] == "MATCHES" else "-"),
+                ]
+                for b in st["behaviours"]
+            ],
+        )
+    else:
+        out.append("behaviours: none matches the topology")
+    out.append(f"poses in H of root {st['root']} (m):")
+    out += _table(
+        ["module", "x", "y", "z", "q (w, x, y, z)"],
+        [[p["module"], *(f"{v:+.4f}" for v in p["position_m"]), str(p["q"])] for p in st["poses"]],
+    )
+    drops = st["coordinator_link_drops"]
+    txt = ", ".join(f"{k}={v}" for k, v in drops.items())
+    out.append(f"coordinator link drops: {txt or 'none'}")
+    return "\n".join(out)
+
+
+#: ANSI: cursor home, clear the screen (--watch on a terminal)
+CLEAR = "\x1b[H\x1b[2J"
+
+
 def run(args: argparse.Namespace) -> int:
+    import sys
+    import time
+
     from freesn_agent.config import parse_addr
     from protocol.signing import load_key
 
     addr = parse_addr(args.coordinator, "--coordinator")
     key = load_key(args.key)
     bind = parse_addr(args.bind, "--bind") if args.bind else None
-    st = asyncio.run(query(addr, key, args.timeout, bind=bind))
-    if args.json:
-        print(json.dumps(st, indent=2))
-        return 0
-    print(f"modules ({len(st['modules'])}):")
-    for m in st["modules"]:
-        print(
-            f"  {m['module']:16s} {'alive' if m['alive'] else 'DOWN ':5s} "
-            f"{m['status']:9s} last {m['age_s']} s ago  faults {m['faults']:#x}  "
-            f"link drops {m['link_drops']}"
-        )
-    print("topology (strut: lower -> upper):")
-    for e in st["edges"]:
-        print(
-            f"  strut {e['strut']:3d}: {e['lower'] or 'free'} -> {e['upper'] or 'free'}  "
-            f"({e['source']})"
-        )
-    print(f"poses in H of root {st['root']}:")
-    for p in st["poses"]:
-        print(f"  {p['module']:16s} p = {p['position_m']} m  q = {p['q']}")
-    drops = st["coordinator_link_drops"]
-    print(f"coordinator link drops: {drops or 'none'}")
-    return 0
+    if args.watch and not args.interval > 0:
+        raise ConfigError(f"--interval: must be > 0, got {args.interval}")
+    where = f"{addr[0]}:{addr[1]}"
+    views = 0
+    ok = True
+    tty = sys.stdout.isatty()
+    while True:
+        t0 = time.monotonic()
+        try:
+            st = asyncio.run(query(addr, key, args.timeout, bind=bind))
+            text = json.dumps(st, indent=None if args.watch else 2) if args.json else None
+        except StatusError as exc:
+            if not args.watch:
+                raise
+            st, text = None, f"freesn status: {exc}"
+        ok = st is not None
+        if text is None:
+            text = render(st or {}, where)
+        if args.watch and tty and not args.json:
+            text = CLEAR + time.strftime("%H:%M:%S ") + text
+        print(text, flush=True)
+        views += 1
+        if not args.watch or (args.count and views >= args.count):
+            return 0 if ok else 2
+        time.sleep(max(0.0, args.interval - (time.monotonic() - t0)))

@@ -65,6 +65,9 @@ class Topology:
         self.graph: nx.MultiDiGraph = nx.MultiDiGraph()
         self._side: dict[tuple[int, Side], int] = {}  # (strut_id, side) -> node_id
         self.version = 0
+        # sorted node / strut ids at ``version`` (the coordinator asks per report)
+        self._nodes: tuple[int, tuple[int, ...]] = (-1, ())
+        self._struts: tuple[int, tuple[int, ...]] = (-1, ())
 
     # ----------------------------------------------------------------- events
     def add_node(self, node_id: int) -> None:
@@ -128,7 +131,7 @@ class Topology:
     # ---------------------------------------------------------------- queries
     def attachment(self, strut_id: int, side: Side) -> int | None:
         """``node_id`` on that connector, or None when it is free."""
-        return self._side.get((strut_id, Side(side)))
+        return self._side.get((strut_id, side if type(side) is Side else Side(side)))
 
     def endpoint(self, strut_id: int, side: Side) -> NodeKey:
         """Vertex of 𝔾 at that connector: the node id, or ``VirtualNode(strut_id)`` when free."""
@@ -152,13 +155,35 @@ class Topology:
     def has_strut(self, strut_id: int) -> bool:
         return (strut_id, Side.LOWER) in self._side or (strut_id, Side.UPPER) in self._side
 
+    def has_node(self, node_id: NodeKey) -> bool:
+        """Whether node module ``node_id`` is in 𝔾 (O(1); ``node_id in nodes()`` is O(N))."""
+        return not is_virtual(node_id) and node_id in self.graph
+
     def struts(self) -> list[int]:
-        """Strut ids in 𝔾, sorted."""
-        return sorted({sid for sid, _ in self._side})
+        """Strut ids in 𝔾, sorted (computed once per :attr:`version`)."""
+        if self._struts[0] != self.version:
+            self._struts = (self.version, tuple(sorted({sid for sid, _ in self._side})))
+        return list(self._struts[1])
 
     def nodes(self) -> list[int]:
-        """Real node ids in 𝔾, sorted."""
-        return sorted(k for k in self.graph.nodes if not is_virtual(k))
+        """Real node ids in 𝔾, sorted (computed once per :attr:`version`)."""
+        if self._nodes[0] != self.version:
+            real = sorted(k for k in self.graph.nodes if not is_virtual(k))
+            self._nodes = (self.version, tuple(real))
+        return list(self._nodes[1])
+
+    def without(self, struts: Iterable[int]) -> Topology:
+        """A copy of 𝔾 without the struts ``struts`` (every node kept); the copy's
+        :attr:`version` starts at 0."""
+        t = Topology()
+        t.graph = self.graph.copy()
+        t._side = dict(self._side)
+        for sid in set(struts):
+            if t.has_strut(sid):
+                t._remove_edge(sid)
+                t._side.pop((sid, Side.LOWER), None)
+                t._side.pop((sid, Side.UPPER), None)
+        return t
 
     def strut_count(self, node_id: int) -> int:
         """Number of strut connectors attached to node ``node_id`` (parallel struts count)."""

@@ -252,9 +252,15 @@ class PoseFieldModel:
         return idx
 
     def prepare(self, connectors: Iterable[tuple[StrutVariation, Side]]) -> None:
-        """Build or load the tables of ``connectors`` now (instead of at their first use)."""
-        for var, side in connectors:
-            self.connector(var, side)
+        """Build or load the tables of ``connectors`` now (instead of at their first use), with
+        progress (:mod:`freesn_sim.progress`: minutes when nothing is cached)."""
+        from .progress import Progress
+
+        items = list(connectors)
+        with Progress(len(items), "field tables", unit="connectors") as prog:
+            for var, side in items:
+                self.connector(var, side)
+                prog.advance()
 
     def _load_patch_response(self) -> None:
         """The saturated patch's response tables (``inter``, ``proj``) of the nominal array: the

@@ -38,15 +38,33 @@ Schema (SI units, degrees only where the key says ``_deg``)::
     heading_deg = 0.0                   # optional vehicle heading; at most one per strut
                                         #   (the other side's follows from the rigid strut)
 
-    [[motions]]
+    [[motions]]                         # run in order by `freesn swarm` once identified
     name = "helix"                      # optional
+    kind = "vehicle"                    # optional (default): drive a connector (a command)
     strut = 1
     side = "lower"                      # the vehicle that follows the waypoints
     dwell_s = 2.0                       # optional: time budget per waypoint (default 2 s)
     waypoints = [[x, y, z], ...]        # unit vectors in the H frame of that side's node, or
     helix = { polar_start_deg = 20, polar_end_deg = 80, turns = 3, points = 73,
               azimuth_start_deg = 0 }   # a spherical helix (Fig. 14), or
-    circle = { polar_deg = 65, azimuth_deg = 0, radius_deg = 8, points = 9 }
+    circle = { polar_deg = 65, azimuth_deg = 0, radius_deg = 8, points = 9 }, or
+    toward_node = 4                     # the direction to node 4 (the strut's far end reaches
+                                        #   it: 2·l_S away), taken from the world when it starts
+    wait_s = 0.0                        # optional, every kind: pause after the motion
+
+    [[motions]]
+    kind = "magnet"                     # move one side's magnets (a MagnetHeight command):
+    strut = 1                           #   up past the holding limit (8 mm) lets go, down to
+    side = "lower"                      #   ≤ 5 mm near a node is pulled onto it
+    height_m = 0.009
+
+    [[motions]]
+    kind = "remove"                     # by hand: pull the strut off (both sides) and carry it
+    strut = 2                           #   away; "replace" puts it back where it was
+
+    [[motions]]
+    kind = "wait"                       # nothing happens for wait_s
+    wait_s = 5.0
 
 Unit vectors may be written rounded: a norm within 1e-3 of 1 is accepted and normalised; further
 off is an error ("not on the unit sphere").
@@ -81,7 +99,21 @@ _TOP = {"name", "description", "reference", "notes", "nodes", "struts", "connect
 _NODE = {"id", "position", "orientation_deg", "fixed"}
 _STRUT = {"id", "magnet_height", "variation_seed", "fixed", "position", "orientation_deg"}
 _CONN = {"strut", "side", "node", "p_n", "polar_deg", "azimuth_deg", "heading_deg"}
-_MOTION = {"name", "strut", "side", "dwell_s", "waypoints", "helix", "circle"}
+_MOTION = {
+    "name",
+    "kind",
+    "strut",
+    "side",
+    "dwell_s",
+    "waypoints",
+    "helix",
+    "circle",
+    "toward_node",
+    "height_m",
+    "wait_s",
+}
+#: motion kinds: commands to an agent (vehicle, magnet) or external acts (remove, replace, wait)
+MOTION_KINDS = ("vehicle", "magnet", "remove", "replace", "wait")
 _HELIX = {"polar_start_deg", "polar_end_deg", "turns", "points", "azimuth_start_deg"}
 _CIRCLE = {"polar_deg", "azimuth_deg", "radius_deg", "points"}
 
@@ -123,8 +155,13 @@ class ConnectionSpec:
 
 @dataclass(frozen=True)
 class Motion:
-    """A motion script: the vehicle ``(strut, side)`` on ``node`` visits ``waypoints`` (K, 3), unit
-    vectors in the node's H frame (the controller's target ``H r̂``, Sec. V-A), ``dwell_s`` each."""
+    """One step of a scenario's motion script (``kind`` one of :data:`MOTION_KINDS`).
+
+    ``vehicle``: the vehicle ``(strut, side)`` on ``node`` visits ``waypoints`` (K, 3), unit
+    vectors in the node's H frame (the controller's target ``H r̂``, Sec. V-A), ``dwell_s`` each
+    — or, with ``toward_node``, the one direction towards that node (``waypoints`` (0, 3)).
+    ``magnet``: ``side``'s magnets to ``height_m`` (m).  ``remove`` / ``replace``: a person takes
+    the strut off / puts it back.  ``wait``: nothing.  Every kind then pauses ``wait_s`` s."""
 
     name: str
     strut: int
@@ -132,6 +169,10 @@ class Motion:
     node: int
     waypoints: F64
     dwell_s: float
+    kind: str = "vehicle"
+    toward_node: int | None = None
+    height_m: float | None = None
+    wait_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -442,6 +483,13 @@ def parse_scenario(doc: dict[str, Any], src: str, spec: ModuleSpec = SPEC) -> Sc
     motions: list[Motion] = []
     for i, t in enumerate(v.tables(doc, "motions")):
         path = f"motions[{i}]"
+        kind = v.string(t.get("kind", "vehicle"), f"{path}.kind", MOTION_KINDS)
+        wait_s = v.number(t.get("wait_s", 0.0), f"{path}.wait_s")
+        if wait_s < 0:
+            raise v.err(f"{path}.wait_s", f"must be ≥ 0, got {wait_s}")
+        if kind != "vehicle":
+            motions.append(_simple_motion(v, t, path, kind, wait_s, strut_ids, spec))
+            continue
         v.table(t, path, _MOTION, {"strut", "side"})
         sid = v.integer(t["strut"], f"{path}.strut")
         if sid not in strut_ids:
@@ -450,10 +498,21 @@ def parse_scenario(doc: dict[str, Any], src: str, spec: ModuleSpec = SPEC) -> Sc
         found = by_key.get((sid, side))
         if found is None:
             raise v.err(f"{path}.side", f"strut {sid} {side.name.lower()} is not attached")
-        given = [k for k in ("waypoints", "helix", "circle") if k in t]
+        if "height_m" in t:
+            raise v.err(f"{path}.height_m", "not a key of a vehicle motion")
+        given = [k for k in ("waypoints", "helix", "circle", "toward_node") if k in t]
         if len(given) != 1:
-            raise v.err(path, "give exactly one of waypoints, helix, circle")
-        if "waypoints" in t:
+            raise v.err(path, "give exactly one of waypoints, helix, circle, toward_node")
+        toward = None
+        if "toward_node" in t:
+            toward = v.integer(t["toward_node"], f"{path}.toward_node")
+            if toward not in node_ids or toward == found[1].node:
+                raise v.err(
+                    f"{path}.toward_node",
+                    f"{toward}: must be another node of the scenario (have {sorted(node_ids)})",
+                )
+            wp = np.zeros((0, 3))
+        elif "waypoints" in t:
             raw = t["waypoints"]
             if not isinstance(raw, list) or not raw:
                 raise v.err(f"{path}.waypoints", "must be a non-empty list of [x, y, z]")
@@ -488,6 +547,9 @@ def parse_scenario(doc: dict[str, Any], src: str, spec: ModuleSpec = SPEC) -> Sc
                 node=found[1].node,
                 waypoints=wp,
                 dwell_s=dwell,
+                kind="vehicle",
+                toward_node=toward,
+                wait_s=wait_s,
             )
         )
     return Scenario(
@@ -500,6 +562,47 @@ def parse_scenario(doc: dict[str, Any], src: str, spec: ModuleSpec = SPEC) -> Sc
         connections=tuple(conns),
         motions=tuple(motions),
         source=src,
+    )
+
+
+def _simple_motion(
+    v: Checker,
+    t: dict[str, Any],
+    path: str,
+    kind: str,
+    wait_s: float,
+    strut_ids: set[int],
+    spec: ModuleSpec,
+) -> Motion:
+    """A ``magnet``, ``remove``, ``replace`` or ``wait`` motion (see :class:`Motion`)."""
+    need = {"magnet": {"strut", "side", "height_m"}, "wait": {"wait_s"}}.get(kind, {"strut"})
+    allowed = {"name", "kind", "wait_s"} | need
+    v.table(t, path, allowed, need)
+    sid = -1
+    if "strut" in t:
+        sid = v.integer(t["strut"], f"{path}.strut")
+        if sid not in strut_ids:
+            raise v.err(f"{path}.strut", f"unknown strut id {sid} (have {sorted(strut_ids)})")
+    side = v.side(t["side"], f"{path}.side") if "side" in t else Side.LOWER
+    height = None
+    if kind == "magnet":
+        height = v.number(t["height_m"], f"{path}.height_m")
+        if not spec.magnet_height_min <= height <= spec.magnet_height_max:
+            raise v.err(
+                f"{path}.height_m",
+                f"{height} m outside the Table I range "
+                f"[{spec.magnet_height_min}, {spec.magnet_height_max}] m",
+            )
+    return Motion(
+        name=v.string(t.get("name", path), f"{path}.name"),
+        strut=sid,
+        side=side,
+        node=-1,
+        waypoints=np.zeros((0, 3)),
+        dwell_s=0.0,
+        kind=kind,
+        height_m=height,
+        wait_s=wait_s,
     )
 
 

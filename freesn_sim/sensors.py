@@ -181,6 +181,12 @@ class Mlx90393ArrayModel:
         return out, self.dead.copy()
 
 
+def _lsb_code(x: float, lsb: float) -> float:
+    """``x`` quantised to a signed 16-bit register of step ``lsb``: clip(rint(x / lsb)) · lsb
+    (``round`` is half-to-even, as ``numpy.rint``)."""
+    return min(max(float(round(x / lsb)), -32768.0), 32767.0) * lsb
+
+
 class Mpu6050Model:
     """MPU6050 gyro + accelerometer with noise, bias, bias random walk, range and 16-bit LSB.
 
@@ -203,22 +209,23 @@ class Mpu6050Model:
             raise ValueError("dt must be positive")
         p = self.params
         sq = math.sqrt(dt)
-        self.gyro_bias = self.gyro_bias + self.rng.normal(0.0, p.gyro_bias_rw * sq, 3)
-        self.accel_bias = self.accel_bias + self.rng.normal(0.0, p.accel_bias_rw * sq, 3)
         bw = math.sqrt(min(p.imu_bandwidth, 0.5 / dt))
-        g = (
-            np.asarray(omega_body, dtype=np.float64)
-            + self.gyro_bias
-            + self.rng.normal(0.0, p.gyro_noise_density * bw, 3)
-        )
-        a = (
-            np.asarray(specific_force_body, dtype=np.float64)
-            + self.accel_bias
-            + self.rng.normal(0.0, p.accel_noise_density * bw, 3)
-        )
-        g = np.clip(np.rint(g / self.gyro_lsb), -32768, 32767) * self.gyro_lsb
-        a = np.clip(np.rint(a / self.accel_lsb), -32768, 32767) * self.accel_lsb
-        return g, a
+        # one draw of 12 standard normals: the same numbers, in the same order, as four
+        # ``normal(0, σ, 3)`` calls (gyro walk, accel walk, gyro noise, accel noise); scalar
+        # arithmetic below (same IEEE operations as the array form, ≈3× faster on 3-vectors)
+        z = self.rng.standard_normal(12).tolist()
+        s_gw, s_aw = p.gyro_bias_rw * sq, p.accel_bias_rw * sq
+        s_gn, s_an = p.gyro_noise_density * bw, p.accel_noise_density * bw
+        gb = [b + s_gw * e for b, e in zip(self.gyro_bias.tolist(), z[0:3], strict=True)]
+        ab = [b + s_aw * e for b, e in zip(self.accel_bias.tolist(), z[3:6], strict=True)]
+        self.gyro_bias = np.array(gb)
+        self.accel_bias = np.array(ab)
+        om = np.asarray(omega_body, dtype=np.float64).tolist()
+        sf = np.asarray(specific_force_body, dtype=np.float64).tolist()
+        lg, la = self.gyro_lsb, self.accel_lsb
+        g = [_lsb_code(w + b + s_gn * e, lg) for w, b, e in zip(om, gb, z[6:9], strict=True)]
+        a = [_lsb_code(f + b + s_an * e, la) for f, b, e in zip(sf, ab, z[9:12], strict=True)]
+        return np.array(g), np.array(a)
 
 
 class WheelEncoder:

@@ -1,4 +1,5 @@
-"""Thin asyncio shell over :class:`protocol.link.Link`: one UDP socket, one timer, no logic.
+"""Thin asyncio shell over :class:`protocol.link.Link`: one datagram transport, one timer, no
+logic.
 
 ::
 
@@ -25,6 +26,11 @@ Link statistics are logged (stdlib :mod:`logging`, logger ``protocol.aio``): nev
 datagram, but one summary line of the drops by reason since the last one, at most every
 ``log_interval_s`` and only when they changed (WARNING when authentication failed or counters
 were refused, INFO for the rest).
+
+The datagrams travel over a :class:`protocol.transport.Transport`: UDP by default
+(:class:`~protocol.transport.UdpTransport`, the socket's receive buffer raised to
+``DEFAULT_RCVBUF``), or ``transport=ZenohTransport(...)`` (:mod:`protocol.transport_zenoh`)
+carrying the same signed datagrams through Eclipse Zenoh.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from .link import Addr, Event, Link, Received
 from .linkstate import LinkStats
 from .messages import AckStatus, CommandAck, Message, ModuleId
 from .signing import PeerRecord
+from .transport import DatagramTransport, Transport, UdpTransport
 
 log = logging.getLogger(__name__)
 
@@ -57,12 +64,14 @@ class DropLog:
         self.interval_s = interval_s
         self.next_at = -float("inf")
         self.last: dict[str, int] = {}
+        self._last_total = 0
 
     def line(self, now: float, stats: LinkStats) -> tuple[int, str] | None:
         """``(logging level, text)`` if the drops changed since the last line and the interval
         passed; else ``None``."""
-        if now < self.next_at:
-            return None
+        if now < self.next_at or stats.dropped_total == self._last_total:
+            return None  # (the total first: O(1) per datagram while nothing is dropped)
+        self._last_total = stats.dropped_total
         cur = stats.dropped
         delta = {k: v - self.last.get(k, 0) for k, v in cur.items() if v != self.last.get(k, 0)}
         if not delta:
@@ -78,7 +87,7 @@ class DropLog:
 
 
 class Endpoint(asyncio.DatagramProtocol):
-    """A bound UDP endpoint driving a :class:`Link`; create it with :func:`open_endpoint`."""
+    """An open datagram endpoint driving a :class:`Link`; create it with :func:`open_endpoint`."""
 
     def __init__(
         self,
@@ -105,7 +114,7 @@ class Endpoint(asyncio.DatagramProtocol):
         self.last_transport_error: Exception | None = None
         self.queue_overflow = 0
         self.callback_errors = 0
-        self._transport: asyncio.DatagramTransport | FaultyTransport | None = None
+        self._transport: DatagramTransport | FaultyTransport | None = None
         self._timer: asyncio.TimerHandle | None = None
         self._timer_at: float | None = None
         self._closed: asyncio.Future[None] | None = None
@@ -114,14 +123,15 @@ class Endpoint(asyncio.DatagramProtocol):
     # ------------------------------------------------------------ DatagramProtocol
 
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # CPython 3.11's selector datagram transport does not subclass DatagramTransport
-        transport = cast(asyncio.DatagramTransport, transport)
+        # CPython 3.11's selector datagram transport does not subclass DatagramTransport; any
+        # transport of protocol.transport has its sendto/close/is_closing/get_extra_info
+        tr = cast(DatagramTransport, transport)
         self._loop = asyncio.get_running_loop()
         self._closed = self._loop.create_future()
         self._transport = (
-            FaultyTransport(transport, self.fault_model, self._loop)
+            FaultyTransport(cast(asyncio.DatagramTransport, tr), self.fault_model, self._loop)
             if self.fault_model is not None
-            else transport
+            else tr
         )
         self._service()
 
@@ -309,25 +319,24 @@ async def open_endpoint(
     persist: Callable[[dict[int, PeerRecord]], None] | None = None,
     log_interval_s: float = 10.0,
     name: str = "",
+    transport: Transport | None = None,
 ) -> Endpoint:
-    """Bind a UDP socket at ``local_addr`` (port 0: any free port) and return its endpoint.
+    """Open ``transport`` (default :class:`~protocol.transport.UdpTransport`: a UDP socket bound
+    at ``local_addr``, port 0 = any free port) for ``link.me`` and return its endpoint.
 
     ``faults`` (if active) puts a seeded :class:`~protocol.faults.FaultyTransport` under the
     outgoing datagrams; ``persist`` writes the peer table (see the module docstring).  Raises
     ``OSError`` if the address cannot be bound.
     """
-    loop = asyncio.get_running_loop()
-    _, proto = await loop.create_datagram_endpoint(
-        lambda: Endpoint(
-            link,
-            clock=clock,
-            on_event=on_event,
-            faults=faults,
-            queue_size=queue_size,
-            persist=persist,
-            log_interval_s=log_interval_s,
-            name=name,
-        ),
-        local_addr=local_addr,
+    proto = Endpoint(
+        link,
+        clock=clock,
+        on_event=on_event,
+        faults=faults,
+        queue_size=queue_size,
+        persist=persist,
+        log_interval_s=log_interval_s,
+        name=name,
     )
+    await (transport or UdpTransport()).open(proto, local_addr, link.me)
     return proto

@@ -50,6 +50,7 @@ from .errors import (
 from .messages import (
     MAX_LIST,
     MESSAGE_TYPES,
+    BehaviourState,
     Message,
     ModuleId,
     ModuleState,
@@ -267,12 +268,14 @@ def snapshot_chunks(
     poses: Sequence[PoseRecord] = (),
     drops: tuple[int, ...] = (),
     max_datagram: int = MAX_DATAGRAM,
+    behaviours: Sequence[BehaviourState] = (),
 ) -> list[StateSnapshot]:
     """Split a state snapshot into self-contained :class:`StateSnapshot` chunks that each encode
     to at most ``max_datagram`` bytes (and at most ``MAX_LIST`` records per list); ``drops`` (the
     sender's link drops) travel in every chunk.
 
-    Records keep their order (modules, then edges, then poses) and are packed greedily; the size
+    Records keep their order (modules, then edges, then poses, then behaviours) and are packed
+    greedily; the size
     bound is computed with worst-case msgpack headers (and any ``query_id``), so every chunk fits
     whatever its final ``chunk``/``chunk_count`` and whatever query it answers.  Always returns at
     least one chunk.
@@ -282,13 +285,17 @@ def snapshot_chunks(
     base = 1 + 5 + 5 + 3 + 3 + 9 + 3 + 3 * 3
     if drops:
         base += len(_packer.pack(list(drops)))
-    chunks: list[tuple[list[ModuleState], list[TopologyEdge], list[PoseRecord]]] = []
-    cur: tuple[list[ModuleState], list[TopologyEdge], list[PoseRecord]] = ([], [], [])
+    if behaviours:  # the added list's head, and an empty ``drops`` before it
+        base += 3 + (0 if drops else 1)
+    Lists = tuple[list[ModuleState], list[TopologyEdge], list[PoseRecord], list[BehaviourState]]
+    chunks: list[Lists] = []
+    cur: Lists = ([], [], [], [])
     size = base
-    records: list[tuple[int, ModuleState | TopologyEdge | PoseRecord]] = [
+    records: list[tuple[int, ModuleState | TopologyEdge | PoseRecord | BehaviourState]] = [
         *((0, m) for m in modules),
         *((1, e) for e in edges),
         *((2, p) for p in poses),
+        *((3, b) for b in behaviours),
     ]
     for which, rec in records:
         n = len(_packer.pack(rec.to_wire()))
@@ -297,7 +304,7 @@ def snapshot_chunks(
         lst: list[Any] = cur[which]
         if size + n > budget or len(lst) >= MAX_LIST:
             chunks.append(cur)
-            cur = ([], [], [])
+            cur = ([], [], [], [])
             size = base
             lst = cur[which]
         lst.append(rec)
@@ -306,7 +313,17 @@ def snapshot_chunks(
     count = len(chunks)
     return [
         StateSnapshot(
-            query_id, snapshot_id, i, count, stamp_ns, root, tuple(m), tuple(e), tuple(p), drops
+            query_id,
+            snapshot_id,
+            i,
+            count,
+            stamp_ns,
+            root,
+            tuple(m),
+            tuple(e),
+            tuple(p),
+            drops,
+            tuple(b),
         )
-        for i, (m, e, p) in enumerate(chunks)
+        for i, (m, e, p, b) in enumerate(chunks)
     ]

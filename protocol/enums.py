@@ -10,6 +10,8 @@ import enum
 
 __all__ = [
     "AckStatus",
+    "BehaveAction",
+    "BehaviourPhase",
     "Capability",
     "EdgeSource",
     "ErrorCode",
@@ -106,6 +108,23 @@ class AckStatus(enum.IntEnum):
     UNSUPPORTED = 2  # this module does not implement the command
     BUSY = 3
     FAILED = 4
+
+
+class BehaveAction(enum.IntEnum):
+    """``Behave.action``: what an operator asks of the coordinator's behaviour runner."""
+
+    START = 0  # start the named behaviour on the live topology (Fig. 11)
+    STOP = 1  # cancel the running behaviour (its struts are sent StopAll)
+
+
+class BehaviourPhase(enum.IntEnum):
+    """``BehaviourState.phase``: a behaviour that matches the topology, or a run's state."""
+
+    MATCHES = 0  # not running; its configuration matches the live topology (can be started)
+    RUNNING = 1
+    DONE = 2
+    FAILED = 3  # ``detail`` says which step and why
+    CANCELLED = 4  # stopped by the operator (Behave STOP)
 
 
 class EdgeSource(enum.IntEnum):

@@ -425,7 +425,7 @@ class Id(Field):
     given) are the module kinds the field may name, e.g. only nodes for a strut's reference node.
     """
 
-    __slots__ = ("kinds", "optional")
+    __slots__ = ("_valid", "kinds", "optional")
 
     def __init__(
         self,
@@ -437,8 +437,15 @@ class Id(Field):
         super().__init__(**kw)
         self.optional = optional
         self.kinds = kinds
+        #: packed u16 -> its ModuleId, for the packed values this field accepted (at most 2^16;
+        #: a decoded id costs one dict lookup instead of the checks below)
+        self._valid: dict[int, ModuleId] = {}
 
     def check(self, owner: object, v: Any) -> ModuleId | None:
+        if type(v) is int:
+            hit = self._valid.get(v)
+            if hit is not None:
+                return hit
         if v is None and self.optional:
             return None
         m = check_module_id(owner, self.name, v)
@@ -446,6 +453,8 @@ class Id(Field):
             raise InvalidField(f"{where(owner, self.name)}: {m} is a broadcast id")
         if self.kinds is not None and m.kind not in self.kinds:
             raise InvalidField(f"{where(owner, self.name)}: {m} is not a {self._kind_text()} id")
+        if type(v) is int:
+            self._valid[v] = m
         return m
 
     def _kind_text(self) -> str:

@@ -33,6 +33,9 @@ class Pair(Field):
         self.elem.bind(name)
 
     def check(self, owner: object, v: Any) -> tuple[Any, ...]:
+        if type(v) is tuple and len(v) == len(self.labels):  # decoded arrays: no ABC check
+            check = self.elem.check
+            return tuple([check(owner, x) for x in v])
         if isinstance(v, str | bytes) or not isinstance(v, Sequence) or len(v) != len(self.labels):
             raise InvalidField(f"{where(owner, self.name)}: expected ({', '.join(self.labels)})")
         return tuple(self.elem.check(owner, x) for x in v)
@@ -72,6 +75,8 @@ class UInts(Field):
         self.bits, self.maxlen, self.at_most = bits, maxlen, at_most
 
     def check(self, owner: object, v: Any) -> tuple[int, ...]:
+        if v == () and type(v) is tuple:  # the usual value of a list that was added (1.1)
+            return v
         t = check_seq(owner, self.name, v)
         if len(t) > self.maxlen:
             raise InvalidField(f"{where(owner, self.name)}: more than {self.maxlen} elements")

@@ -94,11 +94,11 @@ class ModuleId:
 
     @classmethod
     def node(cls, num: int) -> ModuleId:
-        return cls(ModuleKind.NODE, num)
+        return _made(ModuleKind.NODE, num) if cls is ModuleId else cls(ModuleKind.NODE, num)
 
     @classmethod
     def strut(cls, num: int) -> ModuleId:
-        return cls(ModuleKind.STRUT, num)
+        return _made(ModuleKind.STRUT, num) if cls is ModuleId else cls(ModuleKind.STRUT, num)
 
     @classmethod
     def coordinator(cls, num: int = 0) -> ModuleId:
@@ -115,3 +115,10 @@ class ModuleId:
 
     def __str__(self) -> str:
         return f"{self.kind.name.lower()}:{'all' if self.num == ALL else self.num}"
+
+
+@functools.lru_cache(maxsize=16384, typed=True)
+def _made(kind: ModuleKind, num: int) -> ModuleId:
+    """``ModuleId(kind, num)``, made once (ids are immutable; the coordinator names node and strut
+    ids per report).  ``typed``: ``True`` or ``1.0`` never stand for the integer 1."""
+    return ModuleId(kind, num)

@@ -38,6 +38,7 @@ while the application has not acked yet).
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Mapping
 from dataclasses import replace
 
@@ -148,6 +149,10 @@ class Link:
         self._hb_targets: dict[ModuleId, Addr | None] = {}
         self._hb_deadline = now
         self._live_deadline: float | None = None  # <= the earliest alive peer's timeout
+        # retransmission deadlines (deadline, seq, command key), a heap; an entry whose
+        # command was acked or re-armed since is stale and skipped (O(log n) per command)
+        self._rt_heap: list[tuple[float, int, tuple[ModuleId, int]]] = []
+        self._rt_seq = 0
         self._save_forced = False  # a counter passed its persisted limit: save before acting
         self._table_changed = False
         self._last_save = now
@@ -241,6 +246,7 @@ class Link:
                 if p.deadline is None:
                     p.first_sent = now
                     p.deadline = now + self.config.command_rto_s
+                    self._arm_retransmit(p)
             self._unarmed = []
         out, self._outbox = self._outbox, []
         st = self.stats
@@ -259,12 +265,23 @@ class Link:
         t: dict[str, float] = {}
         if self._hb_targets:
             t["heartbeat"] = self._hb_deadline
-        rt = [p.deadline for p in self._pending.values() if p.deadline is not None]
-        if rt:
-            t["retransmit"] = min(rt)
+        heap = self._rt_heap
+        while heap and not self._rt_live(heap[0]):
+            heapq.heappop(heap)
+        if heap:
+            t["retransmit"] = heap[0][0]
         if self._live_deadline is not None:
             t["liveness"] = self._live_deadline
         return t
+
+    def _arm_retransmit(self, p: _Pending) -> None:
+        assert p.deadline is not None
+        self._rt_seq += 1
+        heapq.heappush(self._rt_heap, (p.deadline, self._rt_seq, (p.dst, p.command.command_id)))
+
+    def _rt_live(self, entry: tuple[float, int, tuple[ModuleId, int]]) -> bool:
+        p = self._pending.get(entry[2])
+        return p is not None and p.deadline == entry[0]
 
     def next_timer(self) -> float | None:
         """The earliest armed deadline, or ``None``; call :meth:`handle_timer` when it passed.
@@ -289,9 +306,12 @@ class Link:
                 self.stats.heartbeats_sent += 1
             nxt = self._hb_deadline + cfg.heartbeat_interval_s
             self._hb_deadline = nxt if nxt > now else now + cfg.heartbeat_interval_s
-        for key, p in list(self._pending.items()):
-            if p.deadline is None or now < p.deadline:
-                continue
+        heap, due = self._rt_heap, []
+        while heap and heap[0][0] <= now:
+            entry = heapq.heappop(heap)
+            if self._rt_live(entry):
+                due.append((entry[2], self._pending[entry[2]]))
+        for key, p in due:
             if p.tries >= cfg.command_max_tries:
                 del self._pending[key]
                 self.stats.commands_failed += 1
@@ -304,6 +324,7 @@ class Link:
                 cfg.command_rto_s * cfg.command_backoff ** (p.tries - 1), cfg.command_rto_max_s
             )
             p.deadline = now + rto
+            self._arm_retransmit(p)
         if self._live_deadline is not None and now >= self._live_deadline:
             oldest: float | None = None
             for peer in self._peers.values():

@@ -26,8 +26,11 @@ import math
 from dataclasses import replace
 from typing import ClassVar
 
+from .behave_messages import Behave, BehaviourState
 from .enums import (
     AckStatus,
+    BehaveAction,
+    BehaviourPhase,
     Capability,
     EdgeSource,
     ErrorCode,
@@ -90,6 +93,10 @@ __all__ = [
     "AckStatus",
     "AssignTrack",
     "AttachSide",
+    "Behave",
+    "BehaveAction",
+    "BehaviourPhase",
+    "BehaviourState",
     "BitStreamStart",
     "BitStreamStop",
     "Capability",
@@ -254,6 +261,14 @@ class StrutReport(Message):
     )
     wheel_speed: tuple[float, float, float, float] = floats(
         4, lim=1e4, unit="rad/s", doc="lower-left, lower-right, upper-left, upper-right"
+    )
+    done: tuple[int, ...] = uints(
+        U32,
+        8,
+        default=(),
+        added=True,
+        doc="command ids of the last VehicleTarget / MagnetHeight carried out (target reached, "
+        "lifter at the height), most recent last, each repeated for 5 s",
     )
 
 
@@ -491,6 +506,12 @@ class ModuleState(Record):
         added=True,
         doc="link drops it reported in its last heartbeat (sum over the reasons)",
     )
+    loop_hz: float = f32(
+        0.0, 1e6, default=0.0, added=True, unit="Hz", doc="its main loop rate (last heartbeat)"
+    )
+    errors: int = u32(default=0, added=True, doc="its cumulative sensor/bus errors")
+    detail: str = text(96, default="", added=True, doc="its last error text")
+    drops_by_reason: tuple[int, ...] = uints(U32, MAX_REASONS, default=(), added=True, doc=_DROPS)
 
 
 @record
@@ -548,6 +569,13 @@ class StateSnapshot(Message):
         added=True,
         doc="the coordinator's own cumulative link drops by reason, order of section 6",
     )
+    behaviours: tuple[BehaviourState, ...] = records(
+        BehaviourState,
+        MAX_LIST,
+        default=(),
+        added=True,
+        doc="library behaviours: the running / last one, then those matching the topology",
+    )
 
     def _validate(self) -> None:
         if self.chunk >= self.chunk_count:
@@ -583,6 +611,7 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
         AssignTrack,
         AttachSide,
         StopAll,
+        Behave,
         CommandAck,
         StatusQuery,
         StateSnapshot,
@@ -597,4 +626,5 @@ RECORD_TYPES: tuple[type[Record], ...] = (
     ModuleState,
     TopologyEdge,
     PoseRecord,
+    BehaviourState,
 )

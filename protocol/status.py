@@ -38,6 +38,7 @@ from typing import NamedTuple
 from .codec import MAX_DATAGRAM, snapshot_chunks
 from .messages import (
     MAX_LIST,
+    BehaviourState,
     ModuleId,
     ModuleState,
     PoseRecord,
@@ -64,6 +65,7 @@ class SnapshotContent(NamedTuple):
     edges: Sequence[TopologyEdge] = ()
     poses: Sequence[PoseRecord] = ()
     drops: tuple[int, ...] = ()
+    behaviours: Sequence[BehaviourState] = ()
 
 
 @dataclass
@@ -173,6 +175,7 @@ class SnapshotServer:
                         edges=content.edges,
                         poses=content.poses,
                         drops=content.drops,
+                        behaviours=content.behaviours,
                     )
                     self._shared_at = now
                 bucket = (
@@ -271,12 +274,16 @@ class SnapshotCollector:
         mods: list[ModuleState] = []
         edges: list[TopologyEdge] = []
         poses: list[PoseRecord] = []
+        behaviours: list[BehaviourState] = []
         first = self.chunks[0] if self.chunks else None
         for k in sorted(self.chunks):
             c = self.chunks[k]
             mods += c.modules
             edges += c.edges
             poses += c.poses
+            behaviours += c.behaviours
         if first is None:
             return SnapshotContent(0, None)
-        return SnapshotContent(first.stamp_ns, first.root, mods, edges, poses, first.drops)
+        return SnapshotContent(
+            first.stamp_ns, first.root, mods, edges, poses, first.drops, behaviours
+        )

@@ -126,7 +126,8 @@ def test_still_struts_and_measure_interface() -> None:
     rng = np.random.default_rng(0)
     meas = truth_noise_measure(rng)
     out = meas(w, 1, [(1, Side.LOWER), (2, Side.LOWER)])
-    assert len(out) == 2 and all(abs(np.linalg.norm(p) - 1.0) < 1e-12 for p in out)
+    assert len(out) == 2
+    assert all(p is not None and abs(np.linalg.norm(p) - 1.0) < 1e-12 for p in out)
     recs = run_world(w, 1, [1], {}, {}, meas, rng, LoopConfig(), max_time_s=8.0)
     s = recs[1].summary()
     assert s["degraded_6axis_fraction"] > 0.9  # the centre strut is vertical
@@ -149,22 +150,86 @@ class _FixedLocalizer:
 
 
 @pytest.mark.slow
-def test_localizer_measurement_wiring_and_association() -> None:
-    """Field model + MLX90393 readings reach the localizer; each connector takes the nearest
-    detection within 20°, else None."""
-    from freesn_lab.filters.evaluate import localizer_measure
+def test_localizer_measurement_wiring_and_tracker_identities() -> None:
+    """Field model + MLX90393 readings reach the localizer (through NodeCore); new tracks take
+    the identity the decoder would find (nearest connector within 10°), and from then on each
+    connector takes its track's fix wherever it points — no truth gate."""
+    from freesn_lab.filters.measure import TrackedLocalizer
 
     sc = load_scenario("five-struts")
     w = sc.build_world(seed=0)
-    p2 = w.p_n(2, Side.LOWER, 1)
+    p1, p2 = w.p_n(1, Side.LOWER, 1), w.p_n(2, Side.LOWER, 1)
     near2 = quat.rotate(quat.from_axis_angle([0.0, 0.0, 1.0], math.radians(3.0)), p2)
-    loc = _FixedLocalizer(np.stack([near2, w.p_n(1, Side.LOWER, 1)]))
-    meas = localizer_measure(np.random.default_rng(0), loc)
-    out = meas(w, 1, [(2, Side.LOWER), (1, Side.LOWER), (3, Side.LOWER)])
+    loc = _FixedLocalizer(np.stack([near2, p1]))
+    meas = TrackedLocalizer(np.random.default_rng(0), loc)
+    conns = [(2, Side.LOWER), (1, Side.LOWER), (3, Side.LOWER)]
+    out = meas(w, 1, conns)
     readings, dead = loc.seen[0]
     assert readings.shape == (42, 3) and dead.shape == (42,)
     # the arrays on the node make a field far above the earth's ~50 µT at the nearest sensors
     assert np.nanmax(np.linalg.norm(readings, axis=1)) > 1e-3
     assert out[0] is not None and np.allclose(out[0], near2)
-    assert out[1] is not None and np.allclose(out[1], w.p_n(1, Side.LOWER, 1))
+    assert out[1] is not None and np.allclose(out[1], p1)
     assert out[2] is None  # strut 3 is 90° away from every detection
+    assert meas.stats["decoded"] == 2
+    # strut 2's detection walks away 5° a frame (inside the tracker's gate): its identity stays
+    axis = np.cross(p2, [0.0, 0.0, 1.0])
+    for k in range(1, 7):
+        w.step(0.05)
+        moved = quat.rotate(quat.from_axis_angle(axis, math.radians(5.0 * k)), near2)
+        loc.p_n = np.stack([moved, p1])
+        out = meas(w, 1, conns, predicted=[None, None, None])
+        assert out[0] is not None and np.allclose(out[0], moved)
+    assert out[0] is not None and quat.central_angle(out[0], p2) > math.radians(25.0)
+    assert meas.stats["far_fixes"] >= 1 and meas.stats["decoded"] == 2
+
+
+def test_moving_rig_still_equals_the_world_and_moving_keeps_h_consistent() -> None:
+    """A still base is the world itself; on a tilting, turning base the node filter fed with the
+    rig's exact IMU truth follows the rig's H frame (its yaw rule is the filter's)."""
+    from freesn_agent.filters import NodeFilter
+    from freesn_lab.filters.base import BaseMotion, MovingRig
+
+    sc = load_scenario("single-strut")
+    w0, w1 = sc.build_world(seed=0), sc.build_world(seed=0)
+    still = MovingRig(w1, 1, [1], BaseMotion(0.0, yaw_amp=0.0, sway_amp=0.0))
+    for _ in range(50):
+        w0.set_wheel_speeds(1, Side.LOWER, 0.5, 0.8)
+        still.set_wheel_speeds(1, Side.LOWER, 0.5, 0.8)
+        w0.step(0.01)
+        still.step(0.01)
+    assert np.allclose(still.q_h_s(1, 1), w0.q_h_s(1, 1), atol=1e-12)
+    assert np.allclose(still.omega_s(1), w0.omega_s(1), atol=1e-9)
+    # the world applies its integrated (re-orthonormalised every 256 steps) matrix, the rig the
+    # unit quaternion: 1e-3 relative apart
+    assert np.allclose(still.specific_force_s(1), w0.specific_force_s(1), rtol=1e-3)
+    w = sc.build_world(seed=0)
+    rig = MovingRig(w, 1, [1], BaseMotion(ramp_s=2.0))
+    f = NodeFilter(gain=0.02)
+    worst = tilt = 0.0
+    for k in range(3000):
+        rig.step(0.01)
+        e = f.update(rig.omega_n(1), rig.specific_force_n(1), 0.01)
+        if k > 200:
+            worst = max(worst, float(quat.geodesic_angle(np.array(e.q_h_n), rig.q_h_n(1))))
+        tilt = max(tilt, float(quat.central_angle(quat.rotate(rig.q_w_n(1), [0, 0, 1]), [0, 0, 1])))
+    assert math.degrees(tilt) > 10.0  # the node really tilted
+    assert math.degrees(worst) < 0.5
+
+
+def test_wheel_plant_radius_error_and_slip() -> None:
+    """3 % larger wheels: the vehicle rolls 3 % more than the encoders' nominal odometry says;
+    slip episodes take rolling away only while driving."""
+    from freesn_agent.control.kinematics import wheel_to_body
+    from freesn_lab.filters.plant import OdometryErrors, WheelPlant
+
+    rng = np.random.default_rng(2)
+    p = WheelPlant(OdometryErrors((1.03, 1.03)), rng)
+    wl, wr = p.step(1.0, 1.0, 0.01)
+    assert wheel_to_body(wl, wr)[0] == pytest.approx(1.03 * wheel_to_body(1.0, 1.0)[0])
+    assert np.allclose(p.angle, [0.01, 0.01])
+    q = WheelPlant(OdometryErrors(slip_rate_hz=50.0, slip_loss=0.5, slip_yaw=0.0), rng)
+    assert q.step(0.0, 0.0, 0.01) == (0.0, 0.0) and q.slip_time == 0.0
+    f = [wheel_to_body(*q.step(1.0, 1.0, 0.01))[0] for _ in range(200)]
+    assert q.slip_time > 0.5
+    assert min(f) == pytest.approx(0.5 * max(f))

@@ -183,14 +183,12 @@ def test_bad_samples_rejected_and_reference_change_reinitialises() -> None:
     }
     f = StrutFilter(q0=qt)
     q = f.q
-    bads = [
+    bads: list[dict[str, object]] = [
         {"gyro_s": [math.nan, 0.0, 0.0]},
         {"accel_s": [0.0, 0.0, 0.0]},
         {"accel_s": [0.0, 0.0, 1e4]},
         {"wheels": (math.inf, 0.0)},
         {"q_h_n": (2.0, 0.0, 0.0, 0.0)},
-        {"z_h": (0.0, 0.0, 3.0)},
-        {"z_h": (math.nan, 0.0, 1.0)},
         {"dt": 0.0},
         {"dt": 10.0},
         {"gyro_n": [1e3, 0.0, 0.0]},
@@ -208,6 +206,56 @@ def test_bad_samples_rejected_and_reference_change_reinitialises() -> None:
     assert g.update(**{**ok, "z_h": None}).status is Status.UNINITIALISED  # type: ignore[arg-type]
     e = g.update(**ok)  # type: ignore[arg-type]
     assert math.degrees(float(quat.geodesic_angle(np.array(e.q_h_s), qt))) < 1e-6
+
+
+def test_bad_magnetic_sample_gives_a_gyro_only_step() -> None:
+    """A NaN or non-unit z_meas_h drops only the f_z correction: the step integrates the gyro /
+    odometry and steps on gravity exactly as a step without localisation, status GYRO_ONLY."""
+    qt = quat.from_axis_angle([1.0, 0.0, 0.0], 0.6)
+    zh = tuple(quat.rotate(qt, [0.0, 0.0, 1.0]))
+    acc = tuple(quat.rotate(quat.conj(qt), [0.0, 0.0, G]))
+    args = {
+        "gyro_s": [0.02, -0.01, 0.05], "accel_s": acc, "wheels": (0.0, 0.0),
+        "q_h_n": (1.0, 0.0, 0.0, 0.0), "gyro_n": [0.0] * 3, "dt": 0.01,
+    }  # fmt: skip
+    for bad in [(math.nan, 0.0, 1.0), (0.0, 0.0, 3.0), (math.inf, 0.0, 0.0)]:
+        f, ref = StrutFilter(q0=qt, z_timeout=10.0), StrutFilter(q0=qt, z_timeout=10.0)
+        f.update(z_h=zh, **args)  # type: ignore[arg-type]
+        ref.update(z_h=zh, **args)  # type: ignore[arg-type]
+        q_before = f.q
+        e = f.update(z_h=bad, **args)  # type: ignore[arg-type]
+        r = ref.update(z_h=None, **args)  # type: ignore[arg-type]
+        assert e.status is Status.GYRO_ONLY and not e.z_used
+        assert f.q == r.q_h_s  # identical to the step without a measurement
+        assert q_before is not None and f.q is not None
+        # the gyro was integrated: 0.05 rad/s about z for 10 ms moved the estimate
+        turned = float(quat.geodesic_angle(np.array(f.q), np.array(q_before)))
+        assert turned == pytest.approx(0.01 * math.hypot(0.02, 0.01, 0.05), rel=0.05)
+
+
+def test_odometry_parameters_estimated_online() -> None:
+    """Plant wheels 4 % larger and interval 5 % wider than nominal: the filter's fit of Eq. 7's
+    rows (gyro relative rate against odometry on trusted steps) finds the true scales to 0.5 %."""
+    from freesn_agent.spec import SPEC
+
+    r_n, l_w = SPEC.node_radius, SPEC.wheel_interval
+    s_nom, s_true = math.sqrt(4 * r_n**2 - l_w**2), math.sqrt(4 * r_n**2 - (1.05 * l_w) ** 2)
+    true_f, true_s = 1.04 * s_nom / s_true, 1.04 / 1.05
+    p = KinematicPlant(
+        [1.0, 0.0, 0.0, 0.0], [([0.3, 0.2, 0.93], 0.4)],
+        wheel_radius_scale=(1.04, 1.04), interval_scale=1.05,
+    )  # fmt: skip
+    f = StrutFilter(q0=p.q_h_s(0), odometry_memory=60.0, omega_th=0.05)
+    dt = 0.01
+    for k in range(3000):
+        duty = (0.5, 0.7) if (k // 400) % 2 == 0 else (-0.6, 0.6)
+        p.step([duty], dt)
+        w = tuple(p.vehicles[0].wheel_speed)
+        z = tuple(p.p_n(0)) if k % 5 == 0 else None
+        f.update(p.vehicles[0].omega_rel_s, p.specific_force_s(0), w, p.q_h_n(), [0.0] * 3, z, dt)
+    cf, cs = f.odometry_scale
+    assert cf == pytest.approx(true_f, rel=5e-3)
+    assert cs == pytest.approx(true_s, rel=5e-3)
 
 
 @pytest.mark.parametrize("side", [Side.LOWER, Side.UPPER])

@@ -77,9 +77,12 @@ def test_rejects_bad_samples() -> None:
     z_f, z_c = _axes(0.3, 1.0, 0.0)
     for args in [(math.nan, 0.1), (0.0, -0.1), (0.0, math.inf)]:
         assert f.update(*args, z_f, z_c).status is Status.REJECTED
-    bad = np.array([math.nan, 0.0, 1.0])
-    assert f.update(0.0, 0.1, bad, z_c).status is Status.REJECTED
     assert f.psi == pytest.approx(0.3, abs=1e-15) and f.var == 0.02
+    # a bad magnetic sample costs only the correction: the Eq. 16 prediction still runs
+    bad = np.array([math.nan, 0.0, 1.0])
+    e = f.update(0.5, 0.1, bad, z_c)
+    assert e.status is Status.PREDICT_ONLY
+    assert f.psi == pytest.approx(0.35, abs=1e-12) and f.var == pytest.approx(0.02 + 1e-5)
 
 
 def test_rate_input_eq17() -> None:

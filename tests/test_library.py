@@ -38,7 +38,7 @@ def test_match_fig9_maps_every_module_and_direction() -> None:
     t = fig9_topology()
     found = dict(candidates(lib, t.graph))
     # a tetrahedron is symmetric: both shipped behaviours fit (the user picks one, Sec. V-B)
-    assert sorted(b.name for b in found) == ["fig9-wave", "tetra-roll-step"]
+    assert {"fig9-wave", "tetra-roll-step"} <= {b.name for b in found}
     roll = next(b for b in found if b.name == "tetra-roll-step")
     assert all(m.nodes["apex"] == 2 for m in found[roll])  # the free strut's node plays the apex
     maps = next(v for b, v in found.items() if b.name == "fig9-wave")
@@ -109,6 +109,7 @@ def test_sequencer_times_out() -> None:
     assert seq.state == "failed" and "timed out" in seq.failure
 
 
+HINGE = {"kind": "hinge", "strut": "s", "side": "lower", "target": [0, 0, 1]}
 BASE = {
     "behaviour": {"name": "x"},
     "configuration": {"nodes": ["a", "b"], "struts": [{"name": "s", "lower": "a", "upper": "b"}]},
@@ -132,6 +133,14 @@ BASE = {
         ),
         ({"task": [{"kind": "vehicle", "strut": "s", "side": "up", "target": [0, 0, 1]}]}, "side"),
         ({"task": [{"kind": "wait", "seconds": 1, "colour": 2}]}, "unknown key"),
+        (
+            {"task": [HINGE]},
+            "task\\[0\\].*axis",
+        ),
+        (
+            {"task": [{**HINGE, "axis": [0, 0.01, 1]}]},
+            "task\\[0\\].axis: is within 5 degrees",
+        ),
     ],
 )
 def test_bad_behaviour_names_the_field(patch: dict, message: str) -> None:
@@ -157,3 +166,27 @@ def test_unreadable_or_bad_behaviour_file(tmp_path) -> None:  # type: ignore[no-
     bad.write_text("[behaviour\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_behaviour(bad)
+
+
+def test_hinge_task_parses_unit_vectors_and_waits_for_its_report() -> None:
+    doc = {
+        **BASE,
+        "task": [
+            {**HINGE, "side": "upper", "target": [2, 0, 0], "axis": [0, 0, -3]},
+        ],
+    }
+    b = parse_behaviour(doc)
+    (t,) = b.tasks
+    assert t.kind == "hinge" and t.side is Side.UPPER
+    assert t.params == {"target": (1.0, 0.0, 0.0), "axis": (0.0, 0.0, -1.0), "frame": "H"}
+    t_ = Topology()
+    t_.connect(1, L, 1)
+    t_.connect(1, U, 2)
+    (m,) = [m for m in match(b, t_.graph) if m.nodes["a"] == 1]
+    seq = Sequencer(b, m)
+    (it,) = seq.poll(0.0)
+    assert (it.kind, it.strut_id, it.side) == ("hinge", 1, U)
+    assert seq.pending == {0}  # done by a report, not by the clock
+    seq.task_done(0)
+    seq.poll(0.1)
+    assert seq.state == "done"

@@ -1,8 +1,10 @@
-"""asyncio endpoint on 127.0.0.1 with the seeded fault injector (bounded by timeouts)."""
+"""asyncio endpoint on 127.0.0.1 with the seeded fault injector (bounded by timeouts); the
+loopback tests run over UDP and over the Zenoh transport (skipped without eclipse-zenoh)."""
 
 from __future__ import annotations
 
 import asyncio
+import secrets
 
 import pytest
 
@@ -20,8 +22,27 @@ from protocol.messages import (
     MagnetHeight,
     ModuleId,
 )
+from protocol.transport import Transport
+from protocol.transport_zenoh import available as zenoh_available
 
 C0, S3 = ModuleId.coordinator(), ModuleId.strut(3)
+NO_ZENOH = "eclipse-zenoh is not installed (pip install 'freesn[zenoh]')"
+KINDS = [
+    "udp",
+    pytest.param("zenoh", marks=pytest.mark.skipif(not zenoh_available(), reason=NO_ZENOH)),
+]
+
+
+def _transports(kind: str) -> tuple[Transport | None, Transport | None]:
+    """Two transports that reach each other on 127.0.0.1 (``None``: the UDP default)."""
+    if kind == "udp":
+        return None, None
+    from protocol.transport_zenoh import loopback_transports
+
+    a, b = loopback_transports(2, f"freesn-test-{secrets.token_hex(4)}")
+    return a, b
+
+
 FAST = LinkConfig(
     heartbeat_interval_s=0.05,
     peer_timeout_s=0.4,
@@ -48,11 +69,14 @@ def test_fault_model_is_seeded_and_matches_rates() -> None:
     assert FaultConfig.from_loss(0.2).drop == 0.2 and not FaultConfig().active
 
 
-async def _loopback(faults: FaultConfig | None, n_commands: int) -> dict[str, object]:
+async def _loopback(
+    faults: FaultConfig | None, n_commands: int, kind: str = "udp"
+) -> dict[str, object]:
     strut_events: list[Event] = []
     executed: list[int] = []
+    tr_c, tr_s = _transports(kind)
 
-    coord = await open_endpoint(Link(C0, TEST_KEY, 100, config=FAST), faults=faults)
+    coord = await open_endpoint(Link(C0, TEST_KEY, 100, config=FAST), faults=faults, transport=tr_c)
 
     def on_strut(ev: Event) -> None:
         strut_events.append(ev)
@@ -61,7 +85,7 @@ async def _loopback(faults: FaultConfig | None, n_commands: int) -> dict[str, ob
             strut.ack(ev, AckStatus.OK, "done")
 
     strut = await open_endpoint(
-        Link(S3, TEST_KEY, 200, config=FAST), on_event=on_strut, faults=faults
+        Link(S3, TEST_KEY, 200, config=FAST), on_event=on_strut, faults=faults, transport=tr_s
     )
     strut.link.set_health(Health(HealthStatus.OK, 0, 50.0))
     strut.link.add_heartbeat(C0, coord.local_addr)
@@ -109,15 +133,17 @@ async def _loopback(faults: FaultConfig | None, n_commands: int) -> dict[str, ob
     return out
 
 
-def test_loopback_clean() -> None:
-    r = asyncio.run(_loopback(None, 20))
+@pytest.mark.parametrize("kind", KINDS)
+def test_loopback_clean(kind: str) -> None:
+    r = asyncio.run(_loopback(None, 20, kind))
     assert len(r["acked"]) == 20 and not r["failed"]  # type: ignore[arg-type]
     assert sorted(r["executed"]) == list(range(1, 21))  # type: ignore[arg-type]
     assert r["coord"]["dropped_total"] == 0  # type: ignore[index]
     assert r["noticed_s"] < 0.4 + 0.2  # type: ignore[operator]
 
 
-def test_loopback_with_loss_duplication_reordering() -> None:
+@pytest.mark.parametrize("kind", KINDS)
+def test_loopback_with_loss_duplication_reordering(kind: str) -> None:
     faults = FaultConfig(
         drop=0.2,
         duplicate=0.2,
@@ -127,7 +153,7 @@ def test_loopback_with_loss_duplication_reordering() -> None:
         reorder_delay_s=0.01,
         seed=11,
     )
-    r = asyncio.run(_loopback(faults, 40))
+    r = asyncio.run(_loopback(faults, 40, kind))
     acked = r["acked"]
     assert len(acked) == 40 and not r["failed"]  # type: ignore[arg-type]
     # every command executed exactly once despite loss, duplicates and retransmissions

@@ -26,6 +26,10 @@ from protocol.messages import (
     AckStatus,
     AssignTrack,
     AttachSide,
+    Behave,
+    BehaveAction,
+    BehaviourPhase,
+    BehaviourState,
     BitStreamStart,
     BitStreamStop,
     CommandAck,
@@ -171,6 +175,39 @@ def golden_messages() -> list[tuple[str, Message]]:
         ("state_snapshot_empty", StateSnapshot(1, 1, 0, 1, 0, None)),
         ("error_report", ErrorReport(ErrorCode.BAD_REQUEST, 0x40, 11, "no such snapshot")),
         ("error_report_defaults", ErrorReport(6)),  # type: ignore[arg-type]
+        # added with the behaviour runner (issue 13): new bytes, appended; none above changed
+        ("behave", Behave(10, BehaveAction.START, "tetra-roll-step", 1)),
+        ("behave_stop", Behave(11, BehaveAction.STOP)),
+        (
+            "strut_report_done",
+            StrutReport(6, N1, q, 0, (0.0, 0.0), None, (N1, None), (0.0,) * 4, (7, 2**32 - 1)),  # type: ignore[arg-type]
+        ),
+        (
+            "state_snapshot_behaviours",
+            StateSnapshot(
+                3,
+                9,
+                0,
+                1,
+                5,
+                N1,
+                behaviours=(
+                    BehaviourState(
+                        "tetra-roll-step",
+                        BehaviourPhase.FAILED,
+                        1,
+                        3,
+                        12.5,
+                        1,
+                        (1, 2, 3, 4),
+                        (1, 2, 3, 4, 5, 6, 7),
+                        0b100,
+                        "step 1: strut:7 lost",
+                    ),
+                    BehaviourState("fig9-wave", BehaviourPhase.MATCHES, 0, 4, 0.0, 6),
+                ),
+            ),
+        ),
     ]
 
 
@@ -269,6 +306,12 @@ BAD: dict[str, Callable[[], object]] = {
     "pose_position": lambda: PoseRecord(N1, (1e7, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
     "module_state_age": lambda: ModuleState(N1, True, -1.0),
     "error_report_code": lambda: ErrorReport(0),  # type: ignore[arg-type]
+    "behave_action": lambda: Behave(1, 2),  # type: ignore[arg-type]
+    "behave_name": lambda: Behave(1, BehaveAction.START, "x" * 33),
+    "behaviour_state_flipped": lambda: BehaviourState("x", 0, 0, 1, 0.0, 1, (), (), -1),  # type: ignore[arg-type]
+    "strut_report_done_many": lambda: StrutReport(
+        0, None, (1.0, 0.0, 0.0, 0.0), 0, (0.0, 0.0), None, (None, None), (0.0,) * 4, (1,) * 9
+    ),
     "decode_short": lambda: decode_payload(NodeReport.TYPE, bytes.fromhex("93000000")),
     "decode_track_short": lambda: decode_payload(
         Heartbeat.TYPE, bytes.fromhex("92ca3f80000093000000")

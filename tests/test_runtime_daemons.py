@@ -105,7 +105,7 @@ def test_coordinator_process_notify_status_sigterm(tmp_path: Path) -> None:
             text=True,
             timeout=30,
         )
-        assert st2.returncode == 2 and "no complete answer" in st2.stderr
+        assert st2.returncode == 2 and "wrong key?" in st2.stderr  # not "no answer"
         p.send_signal(signal.SIGTERM)
         rc = p.wait(timeout=10)
         assert rc == 0, p.stderr.read() if p.stderr else ""

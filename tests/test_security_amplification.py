@@ -135,7 +135,12 @@ def test_snapshot_chunks_are_packed_greedily() -> None:
         which = 0 if nxt.modules else 1 if nxt.edges else 2
         full = len(lists[which]) >= pm.MAX_LIST
         worst = dataclasses.replace(
-            prev, query_id=2**32 - 1, stamp_ns=2**64 - 1, chunk=300, root=pm.ModuleId.node(4000)
+            prev,
+            query_id=2**32 - 1,
+            snapshot_id=2**32 - 1,
+            stamp_ns=2**64 - 1,
+            chunk=300,
+            root=pm.ModuleId.node(4000),
         )
         size = len(encode_payload(worst)) + OVERHEAD + len(encode_payload_rec(first))
         assert full or size > MAX_DATAGRAM - 6  # (list headers: up to 2 bytes short each)

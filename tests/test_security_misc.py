@@ -126,7 +126,8 @@ def test_hal_error_at_agent_start_is_reported_with_its_message(
     cfg.write_text(
         f'[agent]\nkind = "strut"\nid = 5\ncoordinator = "127.0.0.1:7600"\n'
         f'key_file = "{key}"\nepoch_file = "{tmp_path / "s.epoch"}"\n'
-        '[imu]\nbackend = "sim"\n[wheels]\nbackend = "sim"\n[lifter]\nbackend = "sim"\n'
+        '[imu]\nbackend = "smbus2"\n[wheels]\nbackend = "serial"\nport = "/dev/ttyS1"\n'
+        '[lifter]\nbackend = "serial"\nport = "/dev/ttyS1"\n'
     )
 
     class Broken:
@@ -192,7 +193,7 @@ def test_status_client_binds_the_local_address_towards_the_coordinator(
         return await real(link, local_addr, **kw)
 
     monkeypatch.setattr(protocol.aio, "open_endpoint", spy)
-    with pytest.raises(ConfigError, match="no complete answer"):
+    with pytest.raises(ConfigError, match="no answer: nothing listens there"):
         asyncio.run(status_cli.query(("127.0.0.1", 9), TEST_KEY, wait_s=0.3))
     assert bound == [("127.0.0.1", 0)]
     import inspect

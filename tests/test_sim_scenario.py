@@ -22,7 +22,7 @@ from freesn_sim.scenario import (
     parse_scenario,
 )
 
-SHIPPED = ["fig9", "five-struts", "single-strut", "tetrahedron", "triangle"]
+SHIPPED = ["fig9", "five-struts", "reconfigure", "single-strut", "tetrahedron", "triangle"]
 
 
 def _doc(name: str) -> dict[str, Any]:
@@ -31,7 +31,8 @@ def _doc(name: str) -> dict[str, Any]:
 
 
 def test_list_scenarios() -> None:
-    assert list_scenarios() == SHIPPED
+    # the behaviour demonstrations (fig17, fig18) are shipped with their own tests
+    assert set(SHIPPED) <= set(list_scenarios()) and list_scenarios() == sorted(list_scenarios())
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -56,7 +57,7 @@ def test_every_scenario_loads_and_builds(name: str) -> None:
         for i in range(len(ps)):
             for j in range(i):
                 assert quat.central_angle(ps[i], ps[j]) >= SPEC.min_connector_angle - 1e-9
-    for m in sc.motions:
+    for m in (m for m in sc.motions if m.kind == "vehicle"):
         assert w.connection(m.strut, m.side) == m.node
         np.testing.assert_allclose(np.linalg.norm(m.waypoints, axis=1), 1.0, atol=1e-12)
     # a second build with the same seed is identical; the variation follows the seed
@@ -208,7 +209,7 @@ def test_heading_on_the_upper_side_places_the_strut() -> None:
 
 
 def test_load_errors(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match=r"no such shipped scenario or file.*shipped: fig9"):
+    with pytest.raises(ConfigError, match=r"no such shipped scenario or file.*shipped: .*fig9"):
         load_scenario("nope")
     bad = tmp_path / "bad.toml"
     bad.write_text("name = \n")
@@ -256,3 +257,26 @@ def test_world_api_rejects_unknown_ids() -> None:
         w.set_wheel_speeds(9, Side.LOWER, 0.0, 0.0)
     with pytest.raises(ValueError, match="kind must be"):
         w.set_fixed("wheel", 1, True)
+
+
+def test_motion_kinds_validated() -> None:
+    d = _doc("reconfigure")
+    sc = parse_scenario(d, "reconfigure.toml")
+    assert [m.kind for m in sc.motions] == ["magnet", "vehicle", "magnet", "remove", "replace"]
+    assert sc.motions[1].toward_node == 4 and sc.motions[1].waypoints.shape == (0, 3)
+    assert sc.motions[0].height_m == pytest.approx(0.009) and sc.motions[2].wait_s == 5.0
+    bad = _doc("reconfigure")
+    bad["motions"][0]["kind"] = "teleport"
+    assert "motions[0].kind: must be one of" in _err(bad)
+    bad = _doc("reconfigure")
+    bad["motions"][0]["height_m"] = 0.02
+    assert "motions[0].height_m: 0.02 m outside the Table I range" in _err(bad)
+    bad = _doc("reconfigure")
+    bad["motions"][1]["toward_node"] = 1
+    assert "motions[1].toward_node: 1: must be another node" in _err(bad)
+    bad = _doc("reconfigure")
+    bad["motions"][3]["side"] = "lower"
+    assert "motions[3].side: unknown key" in _err(bad)
+    bad = _doc("reconfigure")
+    del bad["motions"][0]["height_m"]
+    assert "motions[0].height_m: missing" in _err(bad)

@@ -624,7 +624,7 @@ def test_least_squares_and_min_norm() -> None:
 # ---------------------------------------------------------------- the read-only view
 #: what World adds to WorldView: building, connections, commands, settle and step — nothing else
 MUTATORS = {
-    "add_node", "add_strut", "place_strut", "attach", "detach", "set_fixed", "settle",
+    "add_node", "add_strut", "place_strut", "attach", "detach", "set_fixed", "settle", "carry",
     "set_wheel_speeds", "set_magnet_height", "step", "view",
     "DEFAULT_ATTACH_DISTANCE", "DEFAULT_ATTACH_HEIGHT", "DEFAULT_DETACH_HEIGHT",
     "DEFAULT_CLOSURE_TOL",

@@ -144,7 +144,13 @@ def test_view_of_a_core_reports_each_identification_state() -> None:
     q = (1.0, 0.0, 0.0, 0.0)
     # node 1 sees an unknown array: a broadcast is pending for it (searching)
     core.on_message(t, pm.ModuleId.node(1), pm.NodeReport(1, q, (0, 0, 0), 0, (_track(0),)), 7)
-    # node 2 decoded strut 5's lower connector
+    # node 2 sees one too; the round asks strut 5, which answers on its lower side ...
+    core.on_message(t, pm.ModuleId.node(2), pm.NodeReport(1, q, (0, 0, 0), 0, (_track(3),)), 7)
+    core.tick(t)
+    rid = core.identifier.pending[(2, 3)].request_id
+    start = pm.BitStreamStart(rid, Side.LOWER, 2.0, 19, 0, 3, 0.0)
+    core.on_message(t, pm.ModuleId.strut(5), start, 7)
+    # ... and node 2 decoded strut 5's lower connector
     rep = pm.NodeReport(1, q, (0, 0, 0), 0, (_track(3, 5, Side.LOWER),))
     core.on_message(t, pm.ModuleId.node(2), rep, 7)
     v = view_of(core, t)

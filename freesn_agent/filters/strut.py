@@ -164,6 +164,10 @@ class StrutFilter:
         alone every step (``Status.DEGRADED_6AXIS``).
     max_correction_dt:
         Cap (s) on the time weight a single localisation sample's correction carries.
+    odometry_memory:
+        > 0 estimates the odometry parameters online (:attr:`odometry_scale`, forgetting time in
+        s): the forward and steering rows of Eq. 7 are fitted to the gyro relative rate on the
+        steps gyrodometry trusts the odometry; 0 (default) keeps the nominal Eq. 7.
     """
 
     __slots__ = (
@@ -172,12 +176,14 @@ class StrutFilter:
         "_g2",
         "_kf",
         "_ks",
+        "_odo",
         "_since",
         "_vertical",
         "_w2",
         "gain",
         "max_correction_dt",
         "max_dt",
+        "odometry_memory",
         "omega_th",
         "q",
         "reference",
@@ -198,9 +204,12 @@ class StrutFilter:
         wheel_range: float = 100.0,
         z_timeout: float = 0.5,
         max_correction_dt: float = 0.2,
+        odometry_memory: float = 0.0,
     ) -> None:
         if not gain >= 0.0:
             raise ValueError("gain must be >= 0")
+        if not odometry_memory >= 0.0:
+            raise ValueError("odometry_memory must be >= 0")
         if not omega_th > 0.0:
             raise ValueError("omega_th must be > 0")
         self.gain = float(gain)
@@ -216,6 +225,9 @@ class StrutFilter:
         self._ks = r_w / l_w  # Eq. 7, steering row
         self.z_timeout = float(z_timeout)
         self.max_correction_dt = float(max_correction_dt)
+        self.odometry_memory = float(odometry_memory)
+        # Σ of², Σ of·ω_y, Σ os², Σ os·ω_z of the odometry-parameter fit (forgetting)
+        self._odo = [0.0, 0.0, 0.0, 0.0]
         self._since = 0.0
         self._vertical = False
         self.reference: Side | None = None
@@ -268,9 +280,6 @@ class StrutFilter:
         hx, hy, hz = (float(c) for c in gyro_n)
         dt = float(dt)
         s = gx + gy + gz + ax + ay + az + wl + wr + nw + nx + ny + nz + hx + hy + hz + dt
-        if z_h is not None:
-            zx, zy, zz = (float(c) for c in z_h)
-            s += zx + zy + zz
         ref = self.reference if self.reference is not None else side
         if (
             s - s != 0.0
@@ -280,9 +289,16 @@ class StrutFilter:
             or wl * wl + wr * wr > self._w2
             or not 0.0 < ax * ax + ay * ay + az * az <= self._a2
             or abs(nw * nw + nx * nx + ny * ny + nz * nz - 1.0) > 1e-3
-            or (z_h is not None and abs(zx * zx + zy * zy + zz * zz - 1.0) > 0.1)
         ):
             return self._estimate(Status.REJECTED, ref, OmegaSource.GYRO, (0.0, 0.0, 0.0), False)
+        z_bad = False
+        if z_h is not None:
+            zx, zy, zz = (float(c) for c in z_h)
+            zs = zx + zy + zz
+            if zs - zs != 0.0 or abs(zx * zx + zy * zy + zz * zz - 1.0) > 0.1:
+                # a bad magnetic sample loses only the f_z correction: the gyro / odometry
+                # integral and the gravity step still run (Status.GYRO_ONLY)
+                z_h, z_bad = None, True
         if self.reference is not None and side is not self.reference:
             # the H frame belongs to another node now: start over from the measurements
             self.q = None
@@ -309,9 +325,16 @@ class StrutFilter:
         vx, vy, vz = _rot((nw, nx, ny, nz), hx, hy, hz)  # node rate in H
         vx, vy, vz = _rot((w, -x, -y, -z), vx, vy, vz)  # ... in S
         rx, ry, rz = gx - vx, gy - vy, gz - vz
+        if self.odometry_memory > 0.0:
+            # odometry parameters (ref. [57]): scale the forward and steering rows of Eq. 7 by
+            # the least-squares ratio of the gyro rate to the odometry over slip-free steps
+            cf, cs = self.odometry_scale
+            of, osr = cf * of, cs * osr
         ex, ey, ez = 0.0 - rx, of - ry, osr - rz
         if ex * ex + ey * ey + ez * ez < self.omega_th * self.omega_th:
             ox, oy, oz, src = 0.0, of, osr, OmegaSource.ODOMETRY
+            if self.odometry_memory > 0.0:
+                self._fit_odometry(of / cf, osr / cs, ry, rz, dt)
         else:
             ox, oy, oz, src = rx, ry, rz, OmegaSource.GYRO
         # --- Eq. 15 on the vertical only: ω̄_S = ω_S^gyro + (u·(ω^go − ω_S^gyro)) u, u = up in S ---
@@ -373,7 +396,28 @@ class StrutFilter:
             z -= b * g3
         n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
         self.q = (w * n, x * n, y * n, z * n)
+        if z_bad:
+            status = Status.GYRO_ONLY
         return StrutEstimate(self.q, status, side, src, (ox, oy, oz), z_h is not None)
+
+    @property
+    def odometry_scale(self) -> tuple[float, float]:
+        """Estimated true/nominal scale of Eq. 7's forward and steering rows (1 without data;
+        clamped to [0.8, 1.25])."""
+        a = self._odo
+        cf = a[1] / a[0] if a[0] > 1e-4 else 1.0
+        cs = a[3] / a[2] if a[2] > 1e-4 else 1.0
+        return min(max(cf, 0.8), 1.25), min(max(cs, 0.8), 1.25)
+
+    def _fit_odometry(self, of: float, osr: float, ry: float, rz: float, dt: float) -> None:
+        """Recursive least squares with forgetting (memory ``odometry_memory`` s) of
+        ``ω_y ≈ c_f·of`` and ``ω_z ≈ c_s·os`` (rad/s, strut frame)."""
+        lam = math.exp(-dt / self.odometry_memory)
+        a = self._odo
+        a[0] = lam * a[0] + of * of * dt
+        a[1] = lam * a[1] + of * ry * dt
+        a[2] = lam * a[2] + osr * osr * dt
+        a[3] = lam * a[3] + osr * rz * dt
 
     def _estimate(
         self, status: Status, ref: Side, src: OmegaSource, omega: Vec3, z_used: bool

@@ -111,12 +111,14 @@ class YawFilter:
         3-vectors) measured in ``H_f`` and ``H_c`` when given and both projections pass the gate."""
         u, dt = float(u), float(dt)
         s = u + dt
+        if s - s != 0.0 or not 0.0 < dt <= self.max_dt:
+            return self._est(Status.REJECTED)
         meas = None
         if z_hf is not None and z_hc is not None:
             meas = yaw_measurement(z_hf, z_hc)
-            s += meas[0] + meas[1] + meas[2]
-        if s - s != 0.0 or not 0.0 < dt <= self.max_dt:
-            return self._est(Status.REJECTED)
+            ms = meas[0] + meas[1] + meas[2]
+            if ms - ms != 0.0:  # a bad magnetic sample costs the correction, not the prediction
+                meas = None
         if self.psi is not None:
             self.psi = wrap_angle(self.psi + u * dt)  # Eq. 16 prediction
             self.var += self.process_noise * dt

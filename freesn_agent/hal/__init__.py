@@ -11,7 +11,9 @@ Device kinds (SI units at this boundary; conversions live in the backends):
 
 Backends are named in the agent's config (``backend = "sim" | "smbus2" | "serial"``) and imported
 lazily (python-can style), so ``smbus2``/``pyserial`` are only needed on a real module.  A backend
-module exposes ``KINDS: dict[str, factory]`` with ``factory(cfg: Mapping, ctx: HalContext)``.
+module exposes ``KINDS: dict[str, factory]`` with ``factory(cfg: Mapping, ctx: HalContext)``
+and ``REQUIRES: dict[package, extra]`` for the packages it imports lazily: a missing one is a
+``ConfigError`` naming the extra when the device is opened, not an ImportError in a loop.
 
 Errors: a device raises :class:`HalError` for a failed transaction; the agent counts it in its
 health, retries on the next cycle and never dies of it.  A magnetometer array returns NaN rows for
@@ -21,6 +23,7 @@ individual sensors that failed (``bad_sensors``) rather than failing the whole f
 from __future__ import annotations
 
 import importlib
+import importlib.util
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
@@ -129,6 +132,12 @@ def open_device(kind: str, cfg: Mapping[str, Any], ctx: HalContext, where: str =
             f"{where}.backend: {name!r} needs a package that is missing ({exc}); "
             "install the 'hw' extra"
         ) from exc
+    for pkg, extra in getattr(mod, "REQUIRES", {}).items():  # imported lazily by the backend:
+        if importlib.util.find_spec(pkg) is None:  # a missing one would end a loop later
+            raise ConfigError(
+                f"{where}.backend: {name!r} needs the package {pkg!r}, which is not installed: "
+                f"pip install 'freesn[{extra}]'"
+            )
     kinds: Mapping[str, Callable[..., Any]] = mod.KINDS
     if kind not in kinds:
         raise ConfigError(f"{where}.backend: {name!r} has no {kind!r} device")

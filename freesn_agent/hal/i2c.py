@@ -38,6 +38,9 @@ import numpy as np
 from ..errors import ConfigError
 from . import F64, HalContext, HalError, ImuSample
 
+#: packages imported lazily (checked when a device is opened) -> the extra that installs them
+REQUIRES = {"smbus2": "hw"}
+
 CMD_SB, CMD_SW, CMD_SM, CMD_RM, CMD_RR, CMD_WR = 0x10, 0x20, 0x30, 0x40, 0x50, 0x60
 CMD_EX, CMD_HR, CMD_HS, CMD_RT, CMD_NOP = 0x80, 0xD0, 0xE0, 0xF0, 0x00
 ZYXT = 0x0F

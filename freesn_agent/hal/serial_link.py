@@ -38,6 +38,9 @@ from ..errors import ConfigError
 from ..ids import Side
 from . import F64, HalContext, HalError, ImuSample
 
+#: packages imported lazily (checked when a device is opened) -> the extra that installs them
+REQUIRES = {"serial": "hw"}
+
 
 def checksum(body: str) -> str:
     c = 0

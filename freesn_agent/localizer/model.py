@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,15 +216,16 @@ class Localizer:
         path: str | Path | None = None,
         threads: int = 1,
         threshold: float = DEFAULT_THRESHOLD,
-        min_angle_deg: float = 55.0,
+        min_angle_deg: float = math.degrees(DEFAULT_MIN_ANGLE),
         check_sidecar: bool = True,
         backend: str = "auto",
         refiner: Any = None,
     ) -> Localizer:
         """Load ``path`` (default: the shipped model) on ``backend`` with ``threads`` threads.
 
-        ``threshold`` on C_k (paper: 0.9), ``min_angle_deg`` for NMS (paper: 55°).  When a sidecar
-        ``<path>.json`` exists and ``check_sidecar``, its ``onnx_sha256`` must match the file.
+        ``threshold`` on C_k (paper: 0.9), ``min_angle_deg`` for NMS (45°; the paper's 55°:
+        :mod:`.postprocess` says why not).  When a sidecar ``<path>.json`` exists and
+        ``check_sidecar``, its ``onnx_sha256`` must match the file.
         ``threads`` applies to onnxruntime (numpy: set ``OPENBLAS_NUM_THREADS``).
         """
         p = Path(path) if path is not None else default_model_path()

@@ -3,9 +3,17 @@
 The network gives, per triangle T_k, an existence probability C_k and a SAC μ_k (``(80, 4)``:
 ``[C, μ1, μ2, μ3]``).  A triangle is a *candidate* when ``C_k ≥ threshold`` (0.9, as the paper);
 its μ_k becomes a unit vector by Eq. 3–5 (``grid().sac_to_cart``); non-maximum suppression then
-keeps, greedily by descending C, only candidates at least ``min_angle`` (55°, the paper's value)
-away from every candidate already kept — this merges the double detections a magnet array makes
-when its centre lies near a triangle border.
+keeps, greedily by descending C, only candidates at least ``min_angle`` away from every candidate
+already kept — this merges the double detections a magnet array makes when its centre lies near
+a triangle border.
+
+**Deviation from the paper**: ``min_angle`` is 45°, not Sec. III-B's 55°.  55° is also the
+smallest separation of two arrays on a node; two arrays near it have estimates a little less than
+55° apart about half of the time, and NMS at 55° drops one — on the held-out selection struts
+(``freesn_lab/localizer/nms_select.py``, shipped model) 12 of 1,500 arrays at 5 arrays per node
+(F1 0.996), none at 45° (F1 1.0), with no new false detection in any case without stuck
+sensors; border duplicates point at the same centre, within a few degrees.  45° is the largest
+angle of that sweep with no such loss.
 """
 
 from __future__ import annotations
@@ -22,7 +30,7 @@ from ..grid import grid
 F64 = NDArray[np.float64]
 
 DEFAULT_THRESHOLD = 0.9
-DEFAULT_MIN_ANGLE = math.radians(55.0)
+DEFAULT_MIN_ANGLE = math.radians(45.0)  # NMS; the paper's 55° see the module docstring
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ MLX90393 readings when the model exists, else ``truth+noise``
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -44,7 +45,16 @@ from freesn_agent.filters.strut import StrutFilter, z_meas_h
 from freesn_agent.ids import Side
 from freesn_agent.spec import SPEC, ModuleSpec
 
-from .plant import LocalizationNoise
+from .base import BaseMotion, MovingRig, qconj, qmul, qrot
+from .measure import (
+    Measure,
+    localizer_measure,
+    truth_noise_info,
+    truth_noise_measure,
+)
+from .plant import OdometryErrors, WheelPlant
+
+__all__ = ["localizer_measure", "truth_noise_info", "truth_noise_measure"]
 
 F64 = NDArray[np.float64]
 
@@ -61,6 +71,7 @@ class LoopConfig:
     strut_gain: float = 0.005
     node_gain: float = 0.02
     omega_th: float = 0.02
+    odometry_memory: float = 60.0  # s, online odometry-parameter fit (0: nominal Eq. 7)
     gains: ArcGains = field(default_factory=ArcGains)
 
 
@@ -88,6 +99,8 @@ class StrutRecord:
     degraded_steps: int = 0
     gyro_steps: int = 0
     steps: int = 0
+    odometry_scale: tuple[float, float] = (1.0, 1.0)
+    slip_s: float = 0.0
 
     def summary(self) -> dict[str, Any]:
         eu = np.abs(np.asarray(self.euler)) if self.euler else np.zeros((0, 3))
@@ -111,87 +124,76 @@ class StrutRecord:
             },
             "degraded_6axis_fraction": self.degraded_steps / max(self.steps, 1),
             "gyro_fraction": self.gyro_steps / max(self.steps, 1),
+            "odometry_scale_estimate": list(self.odometry_scale),
+            "slip_time_s": self.slip_s,
         }
 
 
-#: a localisation source: (world, node_id, [(strut_id, side)]) -> p_n per connector (or None)
-Measure = Callable[[Any, int, Sequence[tuple[int, Side]]], list[F64 | None]]
+@dataclass(frozen=True)
+class Case:
+    """One evaluation set-up: the base under the node, the wheels' errors, the IMU residuals.
 
-
-def truth_noise_measure(rng: np.random.Generator) -> Measure:
-    """Localisation by ``truth+noise`` (:class:`LocalizationNoise`): one bias field per strut."""
-    models: dict[int, LocalizationNoise] = {}
-
-    def measure(world: Any, node_id: int, conns: Sequence[tuple[int, Side]]) -> list[F64 | None]:
-        out: list[F64 | None] = []
-        for sid, side in conns:
-            if sid not in models:
-                models[sid] = LocalizationNoise(rng)
-            out.append(models[sid].measure(world.p_n(sid, side, node_id)))
-        return out
-
-    return measure
-
-
-def localizer_measure(
-    rng: np.random.Generator, localizer: Any, max_assoc_deg: float = 20.0
-) -> Measure:
-    """Localisation by the shipped model: the world's arrays on the node → ``PoseFieldModel``
-    (the magpylib + saturating shell + earth field model, tabulated per strut connector and
-    served at any pose; PHYSICS.md) → ``Mlx90393ArrayModel`` readings → ``Localizer``.
-
-    Each connector takes the detection nearest to its true direction within ``max_assoc_deg``
-    (the evaluation's data association; on the robot the tracker's identities do this), else
-    ``None`` (a missed frame: the filter just predicts).
+    ``accel_drift_mg``: 1σ accelerometer bias change (mg, per axis) *after* the six-position
+    calibration (the MPU6050's zero-g level moves ≈0.3-0.5 mg/°C, datasheet: ±35/±60 mg over
+    −40…85 °C; a few degrees of warm-up); ``imu_calibrated``: run the six-position calibration
+    (:mod:`freesn_agent.calibrate_imu`) on each simulated IMU before the run.
     """
-    from freesn_sim.posefield import PoseFieldModel
-    from freesn_sim.sensors import Mlx90393ArrayModel
 
-    field_model = PoseFieldModel()  # one for every node: its tables are per strut connector
-    mlx: dict[int, Any] = {}
-    cos_max = math.cos(math.radians(max_assoc_deg))
+    name: str
+    base: BaseMotion = field(default_factory=lambda: BaseMotion(0.0, yaw_amp=0.0, sway_amp=0.0))
+    odometry: OdometryErrors = field(default_factory=OdometryErrors)
+    imu_calibrated: bool = True
+    accel_drift_mg: float = 0.0
 
-    def measure(world: Any, node_id: int, conns: Sequence[tuple[int, Side]]) -> list[F64 | None]:
-        if node_id not in mlx:
-            mlx[node_id] = Mlx90393ArrayModel(rng)
-        b = field_model.field_at_sensors(world.arrays(node_id), world.r_w_n(node_id))
-        readings, dead = mlx[node_id].read(b)
-        det = localizer.locate(readings, dead)
-        out: list[F64 | None] = []
-        for sid, side in conns:
-            p_true = world.p_n(sid, side, node_id)
-            if len(det) == 0:
-                out.append(None)
-                continue
-            c = det.p_n @ p_true
-            k = int(np.argmax(c))
-            out.append(np.asarray(det.p_n[k], dtype=float) if c[k] >= cos_max else None)
-        return out
-
-    return measure
+    def describe(self) -> dict[str, Any]:
+        b, o = self.base, self.odometry
+        return {
+            "base": "fixed, level" if b.still else (
+                f"tilt {math.degrees(b.tilt_amp):.0f} deg (periods {b.tilt_periods} s), yaw "
+                f"{math.degrees(b.yaw_amp):.0f} deg ({b.yaw_period} s), sway {b.sway_amp} m "
+                f"({b.sway_periods} s)"
+            ),
+            "wheel_radius_scale": list(o.radius_scale),
+            "wheel_interval_scale": o.interval_scale,
+            "slip": {"rate_hz": o.slip_rate_hz, "duration_s": o.slip_duration_s,
+                     "loss": o.slip_loss, "yaw_rad_s": o.slip_yaw},
+            "imu_six_position_calibrated": self.imu_calibrated,
+            "accel_drift_after_calibration_mg": self.accel_drift_mg,
+        }  # fmt: skip
 
 
-def _measurement_source(
-    rng: np.random.Generator,
-) -> tuple[Callable[[], Measure], str, dict[str, Any]]:
-    """A factory of measurement callbacks (one per scenario): the shipped localizer when
-    ``models/localizer.onnx`` exists, else ``truth+noise``; plus the source name and details."""
-    from freesn_agent.localizer.model import Localizer, default_model_path
+#: the paper's set-up (Sec. VI-C): node fixed and level, wheels exactly as nominal, no slip
+PAPER = Case("paper")
+#: the harder one: a tilting, turning, swaying node; +3 %/−2 % wheel radii, +5 % wheel interval,
+#: slip episodes; accelerometer bias drifts 2 mg (1σ) after its calibration
+HARD = Case(
+    "hard",
+    base=BaseMotion(),
+    odometry=OdometryErrors((1.03, 0.98), 1.05, slip_rate_hz=0.1),
+    accel_drift_mg=2.0,
+)
+#: ablation: the harder set-up with the accelerometers left uncalibrated (the old evaluation's IMU)
+HARD_UNCALIBRATED = dataclasses.replace(HARD, name="hard-uncalibrated", imu_calibrated=False,
+                                        accel_drift_mg=0.0)  # fmt: skip
+CASES = {c.name: c for c in (HARD, PAPER, HARD_UNCALIBRATED)}
+DEFAULT_CASES = ("hard", "paper")
 
-    path = default_model_path()
-    if path.is_file():
-        loc = Localizer.load(path)
-        return (lambda: localizer_measure(rng, loc)), "localizer", {"model": str(path)}
-    return (lambda: truth_noise_measure(rng)), "truth+noise", truth_noise_info()
 
+def calibrate_imu_model(model: Any, dt: float, samples: int = 200) -> Any:
+    """Run the six-position procedure (:func:`freesn_agent.calibrate_imu.calibrate`) on a
+    simulated MPU6050: ``samples`` still readings per pose, gravity along ±x, ±y, ±z."""
+    from freesn_agent.calibrate_imu import calibrate
 
-def truth_noise_info() -> dict[str, Any]:
-    return {
-        "model": "smooth position-dependent bias field + white tangent noise "
-        "(freesn_lab.filters.plant.LocalizationNoise)",
-        "bias_rms_deg": math.degrees(LocalizationNoise.BIAS_RMS),
-        "white_sigma_per_axis_deg": math.degrees(LocalizationNoise.WHITE_SIGMA),
-    }
+    poses: list[F64] = []
+    still = np.zeros((0, 3))
+    for k in range(6):
+        sf = np.zeros(3)
+        sf[k // 2] = 9.80665 * (1.0 if k % 2 == 0 else -1.0)
+        reads = [model.read(np.zeros(3), sf, dt) for _ in range(samples)]
+        poses.append(np.array([r[1] for r in reads]))
+        if k == 0:
+            still = np.array([r[0] for r in reads])
+    return calibrate(still, poses)
 
 
 class _Motor:
@@ -219,24 +221,52 @@ def run_world(
     spec: ModuleSpec = SPEC,
     max_time_s: float = 1e9,
     sensor_params: Any = None,
+    case: Case = PAPER,
+    record: dict[int, list[tuple[F64, F64, Any, F64]]] | None = None,
 ) -> dict[int, StrutRecord]:
-    """Closed loop on ``world`` for the lower vehicles of ``struts`` on fixed node ``node_id``.
+    """Closed loop on ``world`` for the lower vehicles of ``struts`` on node ``node_id``.
 
-    ``waypoints[strut]``: ``(k, 3)`` targets in the node's H frame (struts without entry stay
-    still); ``dwell[strut]``: seconds to pause at each reached waypoint.
+    ``waypoints[strut]``: ``(k, 3)`` targets in the node frame N (the scenario's H frame at
+    the start: N = H on the paper's fixed level node; struts without entry stay still);
+    ``dwell[strut]``: seconds to pause at each reached waypoint; ``case``: the base motion,
+    the wheels' errors and the IMU calibration (:class:`Case`).  ``record`` (optional): per
+    strut, every step's ``(gyro − bias, calibrated accel, estimated q_h_s, true q_h_s)`` — the
+    filter's own input and output, for comparisons with other filters on the same data.
     """
+
+    from freesn_agent.calibrate_imu import gyro_bias_at_rest
     from freesn_sim.sensors import DEFAULT_PARAMS, Mpu6050Model, WheelEncoder
 
     sp = DEFAULT_PARAMS if sensor_params is None else sensor_params
     cfg = cfg or LoopConfig()
     dt = cfg.dt
     side = Side.LOWER
+    rig = MovingRig(world, node_id, list(struts), dataclasses.replace(
+        case.base, start_s=float(world.time) + cfg.settle_s))  # fmt: skip
     node_imu = Mpu6050Model(rng, sp)
     imu = {j: Mpu6050Model(rng, sp) for j in struts}
+    acal: dict[int | None, Any] = {}
+    if case.imu_calibrated:
+        for key, model in [(None, node_imu), *imu.items()]:
+            acal[key] = calibrate_imu_model(model, dt)
+            drift = case.accel_drift_mg * 1e-3 * 9.80665
+            model.accel_bias = model.accel_bias + rng.normal(0.0, drift, 3)
+
+    def accel(key: int | None, a: F64) -> F64:
+        c = acal.get(key)
+        return a if c is None else np.asarray(c.accel(a))
+
     enc = {j: (WheelEncoder(rng, sp), WheelEncoder(rng, sp)) for j in struts}
+    wheels_true = {j: WheelPlant(case.odometry, rng, spec) for j in struts}
     cpr = float(enc[struts[0]][0].cpr)
     node_f = NodeFilter(gain=cfg.node_gain)
-    sf = {j: StrutFilter(gain=cfg.strut_gain, omega_th=cfg.omega_th, spec=spec) for j in struts}
+    sf = {
+        j: StrutFilter(
+            gain=cfg.strut_gain, omega_th=cfg.omega_th, spec=spec,
+            odometry_memory=cfg.odometry_memory,
+        )
+        for j in struts
+    }  # fmt: skip
     ctrl = {j: ArcController(cfg.gains, spec) for j in struts}
     pids = {j: (WheelPid(cpr), WheelPid(cpr)) for j in struts}
     motors = {j: (_Motor(spec, cfg.motor_tau), _Motor(spec, cfg.motor_tau)) for j in struts}
@@ -246,35 +276,48 @@ def run_world(
     wp_t = dict.fromkeys(struts, 0.0)
     hold = dict.fromkeys(struts, 0.0)
     moving = [j for j in struts if j in waypoints and len(waypoints[j]) > 0]
+    still_n: list[F64] = []
+    still_s: dict[int, list[F64]] = {j: [] for j in struts}
     bias_n = np.zeros(3)
     bias_s = {j: np.zeros(3) for j in struts}
-    n_cal = 0
     t = 0.0
     step = 0
     for j in struts:  # encoder start counts
-        a = world.wheel_angles(j, side)
+        a = wheels_true[j].angle
         last[j] = (enc[j][0].update(a[0]), enc[j][1].update(a[1]))
     while t < max_time_s:
         done = all(wp_i[j] >= len(waypoints[j]) for j in moving)
         if done and t > cfg.settle_s + 1.0:
             break
-        world.step(dt)
+        rig.step(dt)
         t += dt
         step += 1
         calibrating = t <= cfg.settle_s
-        g_n, a_n = node_imu.read(world.omega_n(node_id), world.specific_force_n(node_id), dt)
-        if calibrating:
-            n_cal += 1
-            bias_n += (g_n - bias_n) / n_cal
+        g_n, a_n = node_imu.read(rig.omega_n(node_id), rig.specific_force_n(node_id), dt)
+        a_n = accel(None, a_n)
+        if calibrating:  # gyro bias at rest (the agents' power-on calibration)
+            still_n.append(g_n)
+            bias_n = gyro_bias_at_rest(still_n, math.inf)[0] if len(still_n) >= 10 else g_n
         ne = node_f.update(g_n - bias_n, a_n, dt)
         q_h_n = ne.q_h_n
         loc = step % cfg.loc_every == 0
-        meas = measure(world, node_id, [(j, side) for j in struts]) if loc else []
+        meas: list[F64 | None] = []
+        if loc:
+            pred: list[F64 | None] = []
+            for j in struts:  # where the filters believe each connector is (pose search)
+                q = sf[j].q
+                pred.append(None if q is None else qrot(qconj(np.asarray(q_h_n)),
+                            qrot(np.asarray(q), np.array([0.0, 0.0, 1.0]))))  # fmt: skip
+            meas = measure(rig, node_id, [(j, side) for j in struts], predicted=pred)
         for k, j in enumerate(struts):
-            g_s, a_s = imu[j].read(world.omega_s(j), world.specific_force_s(j), dt)
+            g_s, a_s = imu[j].read(rig.omega_s(j), rig.specific_force_s(j), dt)
+            a_s = accel(j, a_s)
             if calibrating:
-                bias_s[j] += (g_s - bias_s[j]) / n_cal
-            ang = world.wheel_angles(j, side)
+                still_s[j].append(g_s)
+                bias_s[j] = (
+                    gyro_bias_at_rest(still_s[j], math.inf)[0] if len(still_s[j]) >= 10 else g_s
+                )
+            ang = wheels_true[j].angle
             cl, cr = enc[j][0].update(ang[0]), enc[j][1].update(ang[1])
             k_rad = 2.0 * math.pi / cpr / dt
             wheels = ((cl - last[j][0]) * k_rad, (cr - last[j][1]) * k_rad)
@@ -282,8 +325,10 @@ def run_world(
             p = meas[k] if loc else None
             z_h = None if p is None else z_meas_h(p, side, q_h_n)
             est = sf[j].update(g_s - bias_s[j], a_s, wheels, q_h_n, g_n - bias_n, z_h, dt, side)
-            q_true = world.q_h_s(j, node_id)
-            z_true = quat.rotate(q_true, [0.0, 0.0, 1.0])
+            q_true = rig.q_h_s(j, node_id)
+            if record is not None:
+                record.setdefault(j, []).append((g_s - bias_s[j], a_s, est.q_h_s, q_true))
+            z_true = qrot(q_true, np.array([0.0, 0.0, 1.0]))
             r = recs[j]
             if not calibrating:
                 r.steps += 1
@@ -307,10 +352,14 @@ def run_world(
                 if hold[j] > 0.0:
                     hold[j] -= dt
                 else:
-                    cmd = ctrl[j].command(est.q_h_s, target, side)
+                    # targets in N (Sec. V-A allows N in place of H; N = H on the paper's
+                    # level node): the strut in N from the two filters' estimates
+                    q_n_s = qmul(qconj(np.asarray(q_h_n)), np.asarray(est.q_h_s))
+                    cmd = ctrl[j].command(q_n_s, target, side)
                     wp_t[j] += dt
                     if cmd.done:
-                        r.reached.append(float(quat.central_angle(z_true, target)))
+                        z_true_n = rig.p_n(j, side, node_id)
+                        r.reached.append(float(quat.central_angle(z_true_n, target)))
                         r.reached_est.append(cmd.theta)
                         wp_i[j] += 1
                         wp_t[j] = 0.0
@@ -327,7 +376,10 @@ def run_world(
             orr = pids[j][1].update(wr_t, cr, dt)
             wl = motors[j][0].step(ol.command, dt)
             wr = motors[j][1].step(orr.command, dt)
-            world.set_wheel_speeds(j, side, wl, wr)
+            rig.set_wheel_speeds(j, side, *wheels_true[j].step(wl, wr, dt))
+    for j in struts:
+        recs[j].odometry_scale = sf[j].odometry_scale
+        recs[j].slip_s = wheels_true[j].slip_time
     return recs
 
 
@@ -345,6 +397,7 @@ def single_strut(
     sensor_params: Any = None,
     max_time_s: float = 1e9,
     measure: Measure | None = None,
+    case: Case = PAPER,
 ) -> dict[str, Any]:
     """Table II on the ``single-strut`` scenario (helix of Fig. 14)."""
     sc, world = _scenario("single-strut", seed)
@@ -352,7 +405,7 @@ def single_strut(
     recs = run_world(
         world, m.node, [m.strut], {m.strut: m.waypoints}, {m.strut: m.dwell_s},
         measure or truth_noise_measure(rng), rng, cfg, max_time_s=max_time_s,
-        sensor_params=sensor_params,
+        sensor_params=sensor_params, case=case,
     )  # fmt: skip
     return recs[m.strut].summary()
 
@@ -364,6 +417,7 @@ def five_struts(
     sensor_params: Any = None,
     max_time_s: float = 1e9,
     measure: Measure | None = None,
+    case: Case = PAPER,
 ) -> dict[str, Any]:
     """Table III on the ``five-struts`` scenario: centre strut still, four struts on loops."""
     sc, world = _scenario("five-struts", seed)
@@ -373,7 +427,7 @@ def five_struts(
     dw = {m.strut: m.dwell_s for m in sc.motions}
     recs = run_world(
         world, node, struts, wps, dw, measure or truth_noise_measure(rng), rng, cfg,
-        max_time_s=max_time_s, sensor_params=sensor_params,
+        max_time_s=max_time_s, sensor_params=sensor_params, case=case,
     )  # fmt: skip
     movers = [j for j in struts if j in wps]
     still = [j for j in struts if j not in wps]
@@ -414,65 +468,167 @@ def five_struts(
     return out
 
 
+def _measurement_source(
+    rng: np.random.Generator, source: str
+) -> tuple[Callable[[], Measure], dict[str, Any]]:
+    """A factory of measurement callbacks (one per scenario) for ``source`` (``"localizer"``:
+    the node path of :class:`~.measure.TrackedLocalizer` around ``models/localizer.onnx``;
+    ``"truth+noise"``) and its details."""
+    if source == "truth+noise":
+        return (lambda: truth_noise_measure(rng)), truth_noise_info()
+    from freesn_agent.localizer.model import Localizer, default_model_path
+
+    path = default_model_path()
+    if not path.is_file():
+        raise ConfigError(f"{path}: no shipped localizer model (use --source truth+noise)")
+    loc = Localizer.load(path)
+    made: list[Any] = []
+
+    def make() -> Measure:
+        m = localizer_measure(rng, loc)
+        made.append(m)
+        return m
+
+    info = {
+        "model": str(path),
+        "path": "PoseFieldModel -> Mlx90393ArrayModel -> NodeCore (localizer, tracker); "
+        "identities by pose search, bit decoding before the first estimate",
+        "stats": made,  # replaced by the counts after the run
+    }
+    return make, info
+
+
+def _one_case(
+    case: Case,
+    seed: int,
+    cfg: LoopConfig,
+    sp: Any,
+    max_time_s: float,
+    source: str,
+    observe: Callable[[str, str, Measure], Measure] | None = None,
+) -> dict[str, Any]:
+    rng = np.random.default_rng(seed)  # every case: the same sensor draws
+    make, info = _measurement_source(rng, source)
+
+    def measure(scenario: str) -> Measure:  # --plot: freesn_lab.plots.filters records it
+        m = make()
+        return m if observe is None else observe(case.name, scenario, m)
+
+    out: dict[str, Any] = {
+        "case": case.describe(),
+        "single_strut": single_strut(rng, seed, cfg, sp, max_time_s, measure("single"), case),
+        "five_struts": five_struts(rng, seed, cfg, sp, max_time_s, measure("five"), case),
+    }
+    if "stats" in info:
+        out["localizer_stats"] = [m.stats for m in info["stats"]]
+    return out
+
+
 def evaluate(
     seed: int = 0,
     cfg: LoopConfig | None = None,
     accel_bias_mg: float | None = None,
     max_time_s: float = 1e9,
+    source: str = "localizer",
+    cases: Sequence[str] = DEFAULT_CASES,
+    observe: Callable[[str, str, Measure], Measure] | None = None,
 ) -> dict[str, Any]:
     """The whole evaluation as one JSON-able dict.
 
-    ``accel_bias_mg``: 1σ accelerometer bias (mg) of every MPU6050, overriding the simulator's
-    default (which models an *uncalibrated* part); e.g. 2 mg for factory-calibrated IMUs.
+    Keys (stable): ``measurement_source``, ``measurement_model``, ``plant``, ``imu``,
+    ``filter``, ``seed``, ``single_strut`` / ``five_struts`` (the first case of ``cases``, by
+    default the harder one).  Added: ``case`` (that case's set-up), ``cases`` (every case run:
+    ``{name: {"case", "single_strut", "five_struts", "localizer_stats"}}``, ``"paper"`` being the
+    paper's set-up), ``localizer_stats`` (per scenario: frames, fixes, misses, identities given by
+    ``decoded`` / ``pose_search``, ``far_fixes``), ``cpu_s`` (process CPU time).
+    ``accel_bias_mg``: 1σ accelerometer bias (mg) of every MPU6050 before calibration,
+    overriding the simulator's default (an *uncalibrated* part).
     """
-    import dataclasses
+    import time
 
     from freesn_sim.sensors import DEFAULT_PARAMS
 
+    t0 = time.process_time()
     sp = DEFAULT_PARAMS
     if accel_bias_mg is not None:
         sp = dataclasses.replace(DEFAULT_PARAMS, accel_bias=accel_bias_mg * 1e-3 * 9.80665)
-    rng = np.random.default_rng(seed)
     cfg = cfg or LoopConfig()
-    make, source, info = _measurement_source(rng)
+    if not cases or any(c not in CASES for c in cases):
+        raise ConfigError(f"cases must be among {sorted(CASES)}, got {list(cases)}")
+    if source not in ("localizer", "truth+noise"):
+        raise ConfigError(f"source must be 'localizer' or 'truth+noise', got {source!r}")
+    _, info = _measurement_source(np.random.default_rng(0), source)
+    info.pop("stats", None)
+    from freesn_sim.progress import Progress
+
+    runs = {}
+    with Progress(len(cases), "eval filters", unit="cases") as prog:
+        for c in cases:
+            runs[c] = _one_case(CASES[c], seed, cfg, sp, max_time_s, source, observe)
+            prog.advance()
+    first = runs[cases[0]]
     return {
         "measurement_source": source,
         "measurement_model": info,
-        "plant": "freesn_sim.world.World (scenarios single-strut, five-struts), "
+        "plant": "freesn_sim.world.World (scenarios single-strut, five-struts) on "
+        "freesn_lab.filters.base.MovingRig, wheels through freesn_lab.filters.plant.WheelPlant, "
         "freesn_sim.sensors Mpu6050Model/WheelEncoder",
         "imu": {
             "accel_bias_sigma_mg": sp.accel_bias / 9.80665 * 1e3,
             "gyro_bias_sigma_deg_s": math.degrees(sp.gyro_bias),
             "gyro_bias_calibrated_at_rest_s": cfg.settle_s,
+            "accel_six_position_calibrated": CASES[cases[0]].imu_calibrated,
             "encoder_cpr": sp.encoder_cpr,
         },
         "filter": {
             "strut_gain": cfg.strut_gain,
             "node_gain": cfg.node_gain,
             "omega_th": cfg.omega_th,
+            "odometry_memory_s": cfg.odometry_memory,
             "dt_s": cfg.dt,
             "localisation_hz": 1.0 / (cfg.dt * cfg.loc_every),
         },
         "seed": seed,
-        "single_strut": single_strut(rng, seed, cfg, sp, max_time_s, make()),
-        "five_struts": five_struts(rng, seed, cfg, sp, max_time_s, make()),
+        "case": first["case"],
+        "single_strut": first["single_strut"],
+        "five_struts": first["five_struts"],
+        "localizer_stats": first.get("localizer_stats"),
+        "cases": runs,
+        "cpu_s": time.process_time() - t0,
     }
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--plot", default=None, metavar="DIR", help="write Figs. 14/15-like PNGs into DIR"
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument(
         "--accel-bias-mg",
         type=float,
         default=None,
-        help="1σ accelerometer bias in mg (default: the simulator's uncalibrated MPU6050)",
+        help="1σ accelerometer bias in mg before calibration (default: the simulator's "
+        "uncalibrated MPU6050)",
     )
     p.add_argument(
         "--max-time",
         type=float,
         default=1e9,
         help="stop each scenario after this many simulated seconds (default: run to the end)",
+    )
+    p.add_argument(
+        "--source",
+        choices=["localizer", "truth+noise"],
+        default="localizer",
+        help="localisation: the node path with the shipped model (default) or truth+noise",
+    )
+    p.add_argument(
+        "--case",
+        choices=["all", *CASES],
+        default="all",
+        help="hard (tilting moving node, slip, odometry errors), paper (fixed level node), "
+        "hard-uncalibrated (ablation: raw accelerometers) or all = hard and paper (default)",
     )
 
 
@@ -483,16 +639,29 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--accel-bias-mg must be >= 0")
     if not args.max_time > 0.0:
         raise ConfigError("--max-time must be > 0")
-    res = evaluate(args.seed, accel_bias_mg=args.accel_bias_mg, max_time_s=args.max_time)
+    cases = DEFAULT_CASES if args.case == "all" else (args.case,)
+    plots = None
+    if args.plot is not None:  # the figures (freesn_lab.plots.filters) record the run
+        from freesn_lab.plots.filters import FilterFigures
+
+        plots = FilterFigures(args.plot)
+    res = evaluate(
+        args.seed, accel_bias_mg=args.accel_bias_mg, max_time_s=args.max_time,
+        source=args.source, cases=cases, observe=plots,
+    )  # fmt: skip
+    if plots is not None:
+        plots.write(res)
     if args.json:
         print(json.dumps(res, indent=2))
-    else:
-        s = res["single_strut"]
-        print(f"measurement source: {res['measurement_source']}")
+        return 0
+    print(f"measurement source: {res['measurement_source']}  (cpu {res['cpu_s']:.0f} s)")
+    for name, c in res["cases"].items():
+        s = c["single_strut"]
+        print(f"case {name}: single strut")
         for k in ("z_meas_central_deg", "z_est_central_deg", "geodesic_deg", "euler_alpha_deg",
                   "euler_beta_deg", "euler_gamma_deg"):  # fmt: skip
             print(f"  {k:22s} mean {s[k]['mean']:6.2f}  rms {s[k]['rms']:6.2f}")
-        for ps in res["five_struts"]["per_strut"]:
+        for ps in c["five_struts"]["per_strut"]:
             print(
                 f"  strut {ps['strut']}: z_meas rms {ps['z_meas_central_deg']['rms']:.2f}  "
                 f"geodesic rms {ps['geodesic_deg']['rms']:.2f}"

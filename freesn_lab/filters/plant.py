@@ -179,3 +179,68 @@ class LocalizationNoise:
             return p.copy()
         out: F64 = math.cos(ang) * p + math.sin(ang) * t / ang
         return out
+
+
+@dataclass(frozen=True)
+class OdometryErrors:
+    """What separates the wheels' encoders from the vehicle's motion (systematic odometry errors,
+    ref. [57], and slip).
+
+    ``radius_scale``: true / nominal radius of the (left, right) wheel; ``interval_scale``: true /
+    nominal wheel interval ``l_w``; slip episodes start at ``slip_rate_hz`` (Poisson, only while
+    the vehicle drives), last ``slip_duration_s``, lose ``slip_loss`` of the rolling and add a
+    yaw rate ``slip_yaw`` (rad/s, random sign) the encoders never see.
+    """
+
+    radius_scale: tuple[float, float] = (1.0, 1.0)
+    interval_scale: float = 1.0
+    slip_rate_hz: float = 0.0
+    slip_duration_s: float = 0.5
+    slip_loss: float = 0.3
+    slip_yaw: float = 0.02
+
+
+class WheelPlant:
+    """One vehicle's wheels: motor speeds in, the motion the world rolls and the encoder angles out.
+
+    :meth:`step` integrates the motor (wheel) angles the encoders count and returns the wheel
+    speeds to hand the world (which rolls with the *nominal* Eq. 7) so that the vehicle moves as
+    Eq. 7 with the *true* geometry says, times the slip of the current episode.
+    """
+
+    def __init__(
+        self, errors: OdometryErrors, rng: np.random.Generator, spec: ModuleSpec = SPEC
+    ) -> None:
+        self.errors = errors
+        self.rng = rng
+        self.spec = spec
+        self.angle = np.zeros(2)  # rad, (left, right): what the encoders see
+        lw = spec.wheel_interval * errors.interval_scale
+        self._lw = lw
+        self._s = math.sqrt(4.0 * spec.node_radius**2 - lw**2)
+        self._rl = spec.wheel_radius * errors.radius_scale[0]
+        self._rr = spec.wheel_radius * errors.radius_scale[1]
+        self._slip_left = 0.0
+        self._slip_sign = 1.0
+        self.slip_time = 0.0  # s spent slipping
+
+    def step(self, left: float, right: float, dt: float) -> tuple[float, float]:
+        """Motor wheel speeds (rad/s) over ``dt`` (s) → world wheel speeds (rad/s, nominal Eq 7)."""
+        from freesn_agent.control.kinematics import body_to_wheel
+
+        e = self.errors
+        self.angle += np.array([left, right]) * dt
+        f = (self._rl * left + self._rr * right) / self._s  # Eq. 7, true geometry
+        s = (self._rr * right - self._rl * left) / self._lw
+        driving = abs(left) + abs(right) > 1e-6
+        start = self._slip_left <= 0.0 and driving and e.slip_rate_hz > 0.0
+        if start and self.rng.random() < e.slip_rate_hz * dt:
+            self._slip_left = e.slip_duration_s
+            self._slip_sign = 1.0 if self.rng.random() < 0.5 else -1.0
+        if self._slip_left > 0.0:
+            self._slip_left -= dt
+            if driving:
+                self.slip_time += dt
+                f *= 1.0 - e.slip_loss
+                s = s * (1.0 - e.slip_loss) + self._slip_sign * e.slip_yaw
+        return body_to_wheel(f, s, self.spec)

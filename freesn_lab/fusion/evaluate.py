@@ -54,6 +54,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -68,6 +69,7 @@ from freesn_agent.ids import Side
 from freesn_coordinator.fusion import ConfigurationEstimate, ModuleEstimates, build_plan, fuse
 from freesn_coordinator.optimise import OptimiseParams, Optimiser
 from freesn_coordinator.topology import Topology
+from freesn_sim.progress import Progress
 
 from .bound import fusion_bound
 from .covariance import InputAccuracy
@@ -204,6 +206,10 @@ class _Run:
     bound_sq: list[float] = field(default_factory=list)
     bound_yaw: list[float] = field(default_factory=list)
     residual_max: float = 0.0
+    #: the scored instants: world time (s) and the top node's pose per row and in truth
+    #: (``"truth"``), position (3,) m and q (4,) in H_r -- what Fig. 16 plots
+    times: list[float] = field(default_factory=list)
+    poses: dict[str, list[tuple[F64, F64]]] = field(default_factory=dict)
 
 
 def _rotate_cov(cov: F64, yaw: float) -> F64:
@@ -228,6 +234,7 @@ def _score(run: _Run, name: str, ce: ConfigurationEstimate, s: _Sample) -> None:
         p, q = ce.node_position[TOP], ce.node_orientation[TOP]
     run.sq[name][0].append(float(np.sum((p - s.p_true) ** 2)))
     run.sq[name][1].append(float(quat.geodesic_angle(q, s.q_true)) ** 2)
+    run.poses.setdefault(name, []).append((np.asarray(p, dtype=float), np.asarray(q, dtype=float)))
 
 
 def _run_seed(cfg: EvalConfig, scenario: Any, source: str) -> _Run:
@@ -275,6 +282,8 @@ def _run_seed(cfg: EvalConfig, scenario: Any, source: str) -> _Run:
         p_true, q_true = world_truth(w, ROOT, TOP)
         s = _Sample(est, exact, gauge, p_true, q_true, ends)
         run.samples.append(s)
+        run.times.append(float(w.time))
+        run.poses.setdefault("truth", []).append((np.asarray(p_true), np.asarray(q_true)))
         for name, plan in plans.items():
             _score(run, name, fuse(plan, est), s)
         res = opt.optimise(plans["left_path"], est)
@@ -473,10 +482,13 @@ def evaluate(
     scenario_name: str = "triangle",
     source: str = "auto",
     seeds: int = 1,
+    traces: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Table IV rows for the triangle; ``source`` is ``"auto"`` (filters when usable),
     ``"filters"`` or ``"truth+noise"``; ``seeds`` worlds from ``cfg.seed`` on, pooled.  See the
-    module docstring."""
+    module docstring.  ``traces`` (a dict, filled if given): the first world's scored instants,
+    ``"t"`` (n,) s and per row and ``"truth"`` ``(positions (n, 3) m, q (n, 4))`` of the top
+    node in H_r (``freesn_lab.plots.fusion``)."""
     if source not in ("auto", "filters", "truth+noise"):
         raise ConfigError(f"source must be auto, filters or truth+noise, got {source!r}")
     if seeds < 1:
@@ -485,10 +497,19 @@ def evaluate(
 
     cfg = cfg or EvalConfig()
     scenario = load_scenario(scenario_name)
-    runs = [_run_seed(replace(cfg, seed=cfg.seed + k), scenario, source) for k in range(seeds)]
+    runs: list[_Run] = []
+    with Progress(seeds, "eval fusion", unit="worlds") as prog:
+        for k in range(seeds):
+            runs.append(_run_seed(replace(cfg, seed=cfg.seed + k), scenario, source))
+            prog.advance()
     if any(not r.samples for r in runs):
         raise ConfigError("no samples: the run is shorter than the filters' settling time")
     out = _summary(runs, cfg)
+    if traces is not None:
+        traces["t"] = np.asarray(runs[0].times)
+        traces["top_node"] = TOP
+        for name, pq in runs[0].poses.items():
+            traces[name] = (np.array([p for p, _ in pq]), np.array([q for _, q in pq]))
     if seeds > 1:
         out["per_seed"] = [
             {"seed": cfg.seed + k, **{key: v for key, v in _summary([r], cfg).items()
@@ -523,6 +544,7 @@ def evaluate(
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.add_argument("--plot", default=None, metavar="DIR", help="write a Fig. 16-like PNG into DIR")
     p.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
     p.add_argument(
         "--seeds", type=int, default=1, help="pool this many worlds from --seed on (default 1)"
@@ -547,7 +569,18 @@ def run(args: argparse.Namespace) -> int:
     if not args.max_time > 0:
         raise ConfigError(f"--max-time must be positive, got {args.max_time}")
     cfg = EvalConfig(seed=args.seed, dwell_s=args.dwell, max_time_s=args.max_time)
-    res = evaluate(cfg, args.scenario, args.source, args.seeds)
+    traces: dict[str, Any] | None = {} if args.plot is not None else None
+    if args.plot is not None:
+        from freesn_lab.plots import out_dir
+
+        out_dir(args.plot)  # a directory that cannot be made fails before the run
+    res = evaluate(cfg, args.scenario, args.source, args.seeds, traces)
+    if args.plot is not None and traces is not None:
+        from freesn_lab.plots import out_dir
+        from freesn_lab.plots.fusion import trajectories
+
+        path = trajectories(traces, res, out_dir(args.plot) / "fig16.png")
+        print(f"wrote {path}", file=sys.stderr)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

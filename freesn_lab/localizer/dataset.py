@@ -31,6 +31,7 @@ from freesn_agent.quat import random as random_quat
 from freesn_agent.quat import to_matrix
 from freesn_agent.spec import SPEC, ModuleSpec
 from freesn_sim.field import EARTH_FIELD_W
+from freesn_sim.progress import Progress
 from freesn_sim.response import (
     GENERATOR,
     ResponseTable,
@@ -118,6 +119,8 @@ def generate(
     chunk: int = 4096,
     nodes: Sequence[Mlx90393ArrayModel] | None = None,
     table_fn: Callable[..., ResponseTable] | None = None,
+    residual_offset_T: float = 0.0,
+    residual_share: float = 1.0,
 ) -> LocalizerData:
     """Simulate ``n_samples`` localizer samples (module docstring); returns :class:`LocalizerData`.
 
@@ -131,8 +134,12 @@ def generate(
     ``nodes``: use these sensor models instead (the evaluation plants offsets in them and
     calibrates them; ``n_nodes`` is then ``len(nodes)``).  ``table_fn``: builds a connector's table
     instead of :func:`freesn_sim.response.response_table` (same arguments; the robustness suite's
-    shifted and tilted arrays).  The result records the connector side and node of every sample
-    and depends only on the arguments (byte-identical files for equal arguments).
+    shifted and tilted arrays).  ``residual_offset_T`` (default 0: none): a share
+    ``residual_share`` of the samples gets a constant field disturbance at every sensor, random
+    direction per sensor, magnitude uniform in ``[0, residual_offset_T]`` per sample — the offset
+    left after calibration (magnetised steel, offset drift; :mod:`.randomise`).  The result
+    records the connector side and node of every sample and depends only on the arguments
+    (byte-identical files for equal arguments).
     """
     if n_samples < 1:
         raise ConfigError(f"n_samples must be ≥ 1, got {n_samples}")
@@ -152,6 +159,8 @@ def generate(
         n_nodes = len(nodes)
     if n_nodes < 1:
         raise ConfigError(f"n_nodes must be ≥ 1, got {n_nodes}")
+    if residual_offset_T < 0.0 or not 0.0 <= residual_share <= 1.0:
+        raise ConfigError("residual_offset_T must be ≥ 0 and residual_share in [0, 1]")
     if shell is True:
         shell_model: ShellModel | None = ShellModel(spec=spec)
     elif shell is False:
@@ -161,7 +170,8 @@ def generate(
     tg = tgrid or TableGrid()
 
     ss = np.random.SeedSequence(int(seed))
-    r_pose, r_node, r_fault = (np.random.default_rng(s) for s in ss.spawn(3))
+    # a fourth stream (drawn only with residual offsets) leaves the first three unchanged
+    r_pose, r_node, r_fault, r_resid = (np.random.default_rng(s) for s in ss.spawn(4))
     m = int(n_samples)
     # ---- ground truth draws (all vectorised, fixed order) ----
     counts = r_pose.integers(lo, hi + 1, m) if hi > lo else np.full(m, lo, dtype=np.int64)
@@ -191,10 +201,16 @@ def generate(
     build = table_fn or response_table
     variations = {s: StrutVariation.draw(s, variation_seed, spec) for s in set(strut_arr[slots])}
     tables: dict[tuple[int, int], ResponseTable] = {}
-    for s in sorted(variations):
-        for side in (Side.LOWER, Side.UPPER):
-            if np.any((strut_arr == s) & (sides == int(side))):
-                tables[(s, int(side))] = build(variations[s], side, shell_model, spec, tg)
+    want = [
+        (s, side)
+        for s in sorted(variations)
+        for side in (Side.LOWER, Side.UPPER)
+        if np.any((strut_arr == s) & (sides == int(side)))
+    ]
+    with Progress(len(want), "dataset: response tables", unit="tables") as prog:
+        for s, side in want:
+            tables[(s, int(side))] = build(variations[s], side, shell_model, spec, tg)
+            prog.advance()
     t1 = float(shell_model.T[1]) if shell_model is not None else 1.0
     b_earth_w = np.asarray(earth_field_w, dtype=np.float64)
 
@@ -202,6 +218,7 @@ def generate(
     readings = np.empty((m, 42, 3), dtype=np.float32)
     dead = np.zeros((m, 42), dtype=bool)
     stuck = np.zeros((m, 42), dtype=bool)
+    prog = Progress(m, "dataset: frames", unit="frames")
     for c0 in range(0, m, chunk):
         c1 = min(m, c0 + chunk)
         n = c1 - c0
@@ -226,6 +243,11 @@ def generate(
                 vv = v[sel].reshape(-1, 3)
                 bv = table.lookup(vv, np.repeat(gap, 42)).reshape(len(k), 42, 3)
                 b[k] += np.einsum("kij,kmj->kmi", R[sel], bv)
+        if residual_offset_T > 0.0:
+            # residual offset after calibration: a per-sample constant field at each sensor
+            hit = r_resid.random(n) < residual_share
+            mag = r_resid.uniform(0.0, residual_offset_T, n) * hit
+            b += mag[:, None, None] * random_unit(r_resid, n * 42).reshape(n, 42, 3)
         # ---- sensors ----
         out = np.empty((n, 42, 3))
         for j, node in enumerate(nodes):
@@ -248,6 +270,8 @@ def generate(
             out[dmask] = np.nan
             dead[c0:c1] = dmask
         readings[c0:c1] = out.astype(np.float32)
+        prog.advance(n)
+    prog.close()
 
     tri, sac = labels_from_p_n(p_n)
     meta: dict[str, Any] = {
@@ -261,6 +285,8 @@ def generate(
         "height_range_m": [float(hr[0]), float(hr[1])],
         "dead_sensors": int(dead_sensors),
         "stuck_sensors": int(stuck_sensors),
+        "residual_offset_T": float(residual_offset_T),
+        "residual_share": float(residual_share),
         "n_nodes": int(n_nodes),
         "shell": None if shell_model is None else asdict(shell_model.params),
         "mlx": {"gain_sel": gain_sel, "res": res},

@@ -50,6 +50,7 @@ from freesn_agent.errors import ConfigError
 from freesn_agent.grid import grid
 from freesn_agent.localizer.model import Localizer
 from freesn_agent.localizer.postprocess import Detections
+from freesn_sim.progress import Progress
 
 from . import baselines as bl
 from .conditions import NOMINAL, ROBUSTNESS, Condition, case
@@ -78,6 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness suite")
     p.add_argument("--seed", type=int, default=EVAL_SEED)
     p.add_argument("--json", action="store_true", help="print JSON")
+    p.add_argument(
+        "--plot", default=None, metavar="DIR", help="write a Fig. 13-like PNG per case into DIR"
+    )
     p.add_argument(
         "--record",
         default=None,
@@ -165,7 +169,15 @@ class Evaluator:
         self.hybrid_nominal = bl.hybrid_refiner(self.models.nominal)
         self.lm = bl.hybrid_refiner(self.models.nominal)
 
-    def run(self, d: LocalizerData, baseline_frames: int, crlb_frames: int) -> dict[str, Any]:
+    def run(
+        self,
+        d: LocalizerData,
+        baseline_frames: int,
+        crlb_frames: int,
+        trace: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Every estimator on ``d``; ``trace`` (filled if given): the network's matched true
+        positions ``"p_true"`` (k, 3) and errors ``"err_deg"`` (k,) (Fig. 13)."""
         dead = d.dead if d.dead is not None else np.zeros((len(d), 42), dtype=bool)
         r = d.readings.astype(np.float64)
         t0 = time.process_time()
@@ -197,6 +209,12 @@ class Evaluator:
             assert self.hybrid_nominal.last is not None
             fbn += int((~self.hybrid_nominal.last.ok).sum())
             hyn.append(out.p_n)
+        if trace is not None:
+            from .train import matched_errors
+
+            trace["p_true"], trace["err_deg"], _ = matched_errors(
+                [x.p_n for x in dets], d, MATCH_DEG
+            )
         res: dict[str, Any] = {
             "network": _metrics([x.p_n for x in dets], d),
             "hybrid": {**_metrics(hyb, d), "fallback": round(fb / max(n_det, 1), 4)},
@@ -258,8 +276,10 @@ def evaluate(
     robust_samples: int = 300,
     seed: int = EVAL_SEED,
     log: Any = None,
+    traces: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """All cases and the robustness suite (module docstring)."""
+    """All cases and the robustness suite (module docstring).  ``traces`` (filled if given):
+    per case name, the network's matched true positions and errors (:meth:`Evaluator.run`)."""
     ev = Evaluator(model)
     out: dict[str, Any] = {
         "settings": {
@@ -277,21 +297,26 @@ def evaluate(
         "cases": [],
         "robustness": [],
     }
+    n_cases = 2 * len(arrays) + (len(ROBUSTNESS) if robust_samples > 0 else 0)
+    prog = Progress(n_cases, "eval localizer", unit="cases")
     for ci, n in enumerate(arrays):
         for dead in (False, True):
             cond = Condition("nominal", dead=-3) if dead else NOMINAL
             d = case_data(cond, n, samples, seed + 10 * ci + 5 * dead, EVAL_STRUTS)
             t0 = time.perf_counter()
+            name = f"{n}-array{'s' if n > 1 else ''}" + (", 1-3 dead sensors" if dead else "")
+            tr: dict[str, Any] | None = None if traces is None else traces.setdefault(name, {})
             row = {
-                "case": f"{n}-array{'s' if n > 1 else ''}" + (", 1-3 dead sensors" if dead else ""),
+                "case": name,
                 "arrays": n,
                 "samples": len(d),
-                **ev.run(d, baseline_frames, crlb_frames),
+                **ev.run(d, baseline_frames, crlb_frames, tr),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
             out["cases"].append(row)
             if log is not None:
                 log(json.dumps(row))
+            prog.advance()
     if robust_samples > 0:
         for j, cond in enumerate(ROBUSTNESS):
             d = case_data(cond, 1, robust_samples, seed + 500 + j, ROBUST_STRUTS)
@@ -305,6 +330,8 @@ def evaluate(
             out["robustness"].append(row)
             if log is not None:
                 log(json.dumps(row))
+            prog.advance()
+    prog.close()
     return out
 
 
@@ -342,6 +369,37 @@ def record(res: dict[str, Any], sidecar: str | Path, command: str) -> None:
     p.write_text(json.dumps(side, indent=2, sort_keys=True) + "\n")
 
 
+def figure_numbers(row: dict[str, Any]) -> dict[str, Any]:
+    """The numbers of one case row that its Fig. 13 shows (the network's)."""
+    net = row["network"]
+    return {
+        "case": row["case"],
+        "samples": row["samples"],
+        **{k: net[k] for k in ("rms_deg", "p95_deg", "f1")},
+    }
+
+
+def plot_cases(res: dict[str, Any], traces: dict[str, Any], directory: str) -> list[Path]:
+    """``--plot DIR``: ``fig13_<case>.png`` per case (:mod:`freesn_lab.plots.sphere`)."""
+    from freesn_lab.plots import out_dir
+    from freesn_lab.plots.sphere import error_over_sphere
+
+    d = out_dir(directory)
+    out = []
+    for row in res["cases"]:
+        tr = traces.get(row["case"])
+        if not tr:
+            continue
+        slug = row["case"].replace(", ", "_").replace(" ", "-")
+        title = f"Localizer error over the sphere, {row['case']} (Fig. 13-like, simulated)"
+        out.append(
+            error_over_sphere(
+                tr["p_true"], tr["err_deg"], figure_numbers(row), d / f"fig13_{slug}.png", title
+            )
+        )
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         arrays = tuple(int(a) for a in args.arrays.split(","))
@@ -359,6 +417,11 @@ def run(args: argparse.Namespace) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    traces: dict[str, Any] | None = {} if args.plot is not None else None
+    if args.plot is not None:
+        from freesn_lab.plots import out_dir
+
+        out_dir(args.plot)  # a directory that cannot be made fails before the run
     res = evaluate(
         args.model,
         args.samples,
@@ -368,7 +431,11 @@ def run(args: argparse.Namespace) -> int:
         0 if args.no_robustness else args.robust_samples,
         args.seed,
         log,
+        traces,
     )
+    if args.plot is not None and traces is not None:
+        for path in plot_cases(res, traces, args.plot):
+            log(f"wrote {path}")
     if args.record:
         record(res, args.record, "freesn eval localizer " + " ".join(sys.argv[3:]))
     if args.json:

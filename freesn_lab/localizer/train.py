@@ -79,6 +79,7 @@ from freesn_agent.localizer.model import (
     sidecar_path,
 )
 from freesn_agent.localizer.postprocess import DEFAULT_MIN_ANGLE, DEFAULT_THRESHOLD, decode
+from freesn_sim.progress import Progress
 
 from .datafile import LocalizerData
 from .onnx_graph import gather_permutations
@@ -109,6 +110,8 @@ class TrainConfig:
     val_fraction: float = 0.05
     seed: int = 0
     threads: int = 2
+    init: str = ""  # fine-tune from this ONNX model ("" = random init)
+    select_score_f1_weight: float = 10.0  # selection score = RMS° + this × (1 − F1)
 
 
 # ---------------------------------------------------------------------------------- network
@@ -194,6 +197,48 @@ class LocalizerNet(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         c_logit, mu = self.logits(x)
         return torch.cat([torch.sigmoid(c_logit)[..., None], mu], dim=-1)
+
+
+def load_onnx_weights(net: LocalizerNet, path: str | Path) -> None:
+    """Copy an exported model's weights into ``net`` (same architecture).
+
+    The exporter names the biases after the torch parameters but not the weight matrices (they
+    appear transposed as ``onnx::MatMul_*`` inputs); those are taken in graph order — embedding,
+    the graph convolutions, the MLP, the head — and the result is checked against onnxruntime
+    on random features (max |Δ| ≤ 1e-4, else ``ValueError``).
+    """
+    from onnx import numpy_helper
+
+    model = onnx.load(str(path))
+    inits = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    weights = [
+        inits[nd.input[1]]
+        for nd in model.graph.node
+        if nd.op_type == "MatMul" and nd.input[1] in inits and inits[nd.input[1]].ndim == 2
+    ]
+    gcn: list[GraphConv] = list(net.gcn)  # type: ignore[arg-type]
+    lins: list[nn.Linear] = [net.embed, *(g.lin for g in gcn), net.mlp, net.head]
+    names = ["embed", *(f"gcn.{i}.lin" for i in range(len(net.gcn))), "mlp", "head"]
+    if len(weights) != len(lins):
+        raise ValueError(f"{path}: {len(weights)} weight matrices, the net has {len(lins)}")
+    with torch.no_grad():
+        for lin, name, w in zip(lins, names, weights, strict=True):
+            if tuple(w.shape) != tuple(lin.weight.shape[::-1]):
+                raise ValueError(f"{path}: {name} has shape {w.shape}, want {lin.weight.shape}")
+            lin.weight.copy_(torch.from_numpy(w.T.copy()))
+            lin.bias.copy_(torch.from_numpy(inits[f"{name}.bias"].copy()))
+    import onnxruntime as ort
+
+    x = np.random.default_rng(0).standard_normal((4, N_TRIANGLES, N_FEATURES)).astype(np.float32)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    ref = sess.run(None, {sess.get_inputs()[0].name: x})[0]
+    with torch.no_grad():
+        got = net.eval()(torch.from_numpy(x)).numpy()
+    net.train()
+    if float(np.max(np.abs(got - ref))) > 1e-4:
+        raise ValueError(
+            f"{path}: weights copied but outputs differ by {np.max(np.abs(got - ref))}"
+        )
 
 
 # ---------------------------------------------------------------------------------- data
@@ -331,11 +376,17 @@ def evaluate_outputs(
     return match_metrics([d.p_n for d in dets], data, match_deg)
 
 
-def match_metrics(det_p: list[F64], data: LocalizerData, match_deg: float = 10.0) -> dict[str, Any]:
-    """One-to-one matching of detections ``det_p[i]`` ``(n_i, 3)`` to the true arrays."""
+def matched_errors(
+    det_p: list[F64], data: LocalizerData, match_deg: float = 10.0
+) -> tuple[F64, F64, tuple[int, int, int]]:
+    """One-to-one matching of detections ``det_p[i]`` ``(n_i, 3)`` to the true arrays (Hungarian
+    on the central angle, a match within ``match_deg``).  Returns the matched true positions
+    ``(k, 3)`` (unit vectors, node frame), their central-angle errors ``(k,)`` in degrees and
+    ``(tp, fp, fn)``."""
     from scipy.optimize import linear_sum_assignment
 
     errs: list[float] = []
+    where: list[F64] = []
     tp = fp = fn = 0
     lim = math.radians(match_deg)
     for i, p in enumerate(det_p):
@@ -351,7 +402,13 @@ def match_metrics(det_p: list[F64], data: LocalizerData, match_deg: float = 10.0
         fp += len(p) - int(ok.sum())
         fn += len(t) - int(ok.sum())
         errs += list(np.degrees(ang[r, c][ok]))
-    e = np.array(errs)
+        where += list(t[c[ok]])
+    return np.array(where).reshape(-1, 3), np.array(errs), (tp, fp, fn)
+
+
+def match_metrics(det_p: list[F64], data: LocalizerData, match_deg: float = 10.0) -> dict[str, Any]:
+    """One-to-one matching of detections ``det_p[i]`` ``(n_i, 3)`` to the true arrays."""
+    _, e, (tp, fp, fn) = matched_errors(det_p, data, match_deg)
     prec = tp / (tp + fp) if tp + fp else 1.0
     rec = tp / (tp + fn) if tp + fn else 1.0
     f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
@@ -382,6 +439,8 @@ class TrainResult:
     train_seconds: float = 0.0
     n_train: int = 0
     n_val: int = 0
+    select_metrics: dict[str, Any] = field(default_factory=dict)
+    select_epoch: int = 0
 
 
 def _predict(
@@ -396,8 +455,19 @@ def _predict(
     return np.concatenate(outs)
 
 
-def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult:
-    """Train on ``data`` (shuffled, ``val_fraction`` held out); deterministic for a seed."""
+def train(
+    data: LocalizerData,
+    cfg: TrainConfig,
+    log: Any = None,
+    select: LocalizerData | None = None,
+) -> TrainResult:
+    """Train on ``data`` (shuffled, ``val_fraction`` held out); deterministic for a seed.
+
+    ``cfg.init``: start from that ONNX model's weights and keep its normalisation (fine-tuning).
+    ``select``: the held-out selection set (:func:`.randomise.selection_data`); scored after
+    every epoch (RMS° + ``cfg.select_score_f1_weight`` × (1 − F1)) and the best epoch's weights
+    are returned instead of the last.
+    """
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -408,7 +478,12 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
     val_idx, tr_idx = np.sort(perm[:n_val]), perm[n_val:]
     tr, va = data.subset(tr_idx), data.subset(val_idx)
 
-    norm = Normalisation(b0=cfg.b0, scale=feature_scale(tr.readings, cfg.b0))
+    if cfg.init:
+        from freesn_agent.localizer.model import read_metadata
+
+        norm = Normalisation.from_dict(read_metadata(cfg.init)["normalisation"])
+    else:
+        norm = Normalisation(b0=cfg.b0, scale=feature_scale(tr.readings, cfg.b0))
     feat = _Featuriser(norm)
     c_np, mu_np, wc_np = make_labels(
         tr, math.radians(cfg.border_margin_deg), math.radians(cfg.ignore_margin_deg)
@@ -423,6 +498,14 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
     wc_all = torch.tensor(wc_np, dtype=torch.float32)
 
     net = LocalizerNet(cfg.width, cfg.gcn_layers, cfg.aggregation)
+    if cfg.init:
+        load_onnx_weights(net, cfg.init)
+    best: tuple[float, int, dict[str, torch.Tensor], dict[str, Any]] | None = None
+    if select is not None:
+        sm = _val(net, feat, select)
+        best = (_score(sm, cfg), 0, {k: v.clone() for k, v in net.state_dict().items()}, sm)
+        if log is not None:
+            log(json.dumps({"epoch": 0, "select_rms_deg": sm["rms_deg"], "select_f1": sm["f1"]}))
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     n_tr = len(tr)
     steps_per_epoch = max(1, math.ceil(n_tr / cfg.batch))
@@ -431,6 +514,8 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
     sched = torch.optim.lr_scheduler.ExponentialLR(opt, gamma)
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
+    # a bar with ETA on a terminal, periodic lines otherwise; none when the caller is quiet
+    prog = Progress(total, "train", unit="steps") if log is not None else None
     for ep in range(cfg.epochs):
         order = torch.randperm(n_tr, generator=gen)
         tot = 0.0
@@ -445,7 +530,19 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
             opt.step()
             sched.step()
             tot += float(loss.detach()) * len(idx)
+            if prog is not None:
+                prog.advance()
         rec: dict[str, float] = {"epoch": ep + 1, "loss": tot / n_tr}
+        if select is not None and best is not None:
+            sm = _val(net, feat, select)
+            rec.update({"select_rms_deg": sm["rms_deg"], "select_f1": sm["f1"]})
+            if _score(sm, cfg) < best[0]:
+                best = (
+                    _score(sm, cfg),
+                    ep + 1,
+                    {k: v.clone() for k, v in net.state_dict().items()},
+                    sm,
+                )
         history.append(rec)
         if log is not None and (ep + 1 == cfg.epochs or (ep + 1) % max(1, cfg.epochs // 10) == 0):
             if n_val:
@@ -453,11 +550,24 @@ def train(data: LocalizerData, cfg: TrainConfig, log: Any = None) -> TrainResult
                 rec.update({"val_rms_deg": vm["rms_deg"], "val_f1": vm["f1"]})
             rec["elapsed_s"] = round(time.perf_counter() - t0, 1)
             log(json.dumps(rec))
+    if prog is not None:
+        prog.close()
+    if best is not None:
+        net.load_state_dict(best[2])
     res = TrainResult(net, norm, cfg, history, train_seconds=time.perf_counter() - t0)
     res.n_train, res.n_val = n_tr, n_val
+    if best is not None:
+        res.select_epoch, res.select_metrics = best[1], best[3]
     if n_val:
         res.val_metrics = _val(net, feat, va)
     return res
+
+
+def _score(m: dict[str, Any], cfg: TrainConfig) -> float:
+    """Selection score (lower is better): RMS° + weight × (1 − F1); no match at all scores as a
+    90° error."""
+    rms = float(m["rms_deg"])
+    return (90.0 if math.isnan(rms) else rms) + cfg.select_score_f1_weight * (1.0 - float(m["f1"]))
 
 
 def _val(net: LocalizerNet, feat: _Featuriser, va: LocalizerData) -> dict[str, Any]:
@@ -524,6 +634,11 @@ def export_onnx(res: TrainResult, path: str | Path, extra_meta: dict[str, Any]) 
         "val_samples": res.n_val,
         "train_seconds": round(res.train_seconds, 1),
         "val_metrics": res.val_metrics,
+        **(
+            {"select_metrics": res.select_metrics, "select_epoch": res.select_epoch}
+            if res.select_metrics
+            else {}
+        ),
         "torch": torch.__version__,
         "weights_sha256": wh.hexdigest(),
         **extra_meta,

@@ -39,6 +39,9 @@ DEFAULT_SAMPLES = 60_000
 DEFAULT_EPOCHS = 20
 DEFAULT_SEED = 0
 DEFAULT_MULTI_SHARE = 0.5
+#: world seeds of the randomised training data start here (+ --seed); the selection set's at
+#: :data:`.randomise.SELECT_SEED`
+RANDOMISE_SEED = 5000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,46 +60,73 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="share of simulated samples with 2, 3 or 5 arrays (0 = single-array, as the paper; "
         "the shipped model uses 0.5, see the module docstring)",
     )
+    p.add_argument(
+        "--randomise",
+        type=float,
+        default=0.0,
+        help="share of simulated samples from domain-randomised worlds (randomise.py, "
+        "LOCALIZER_TRAINING.md; 0 = nominal physics only)",
+    )
+    p.add_argument(
+        "--worlds", type=int, default=16, help="randomised worlds (one strut, two tables each)"
+    )
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="MODEL",
+        help="fine-tune from this ONNX model (its weights and normalisation)",
+    )
+    p.add_argument("--lr", type=float, default=None, help="initial learning rate (default 2e-3)")
+    p.add_argument(
+        "--select-samples",
+        type=int,
+        default=0,
+        help="frames of the held-out selection set (randomise.selection_data) that pick the "
+        "checkpoint; 0 = keep the last epoch",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
 
 
-def simulate(samples: int, seed: int, multi_share: float = 0.0) -> Any:
-    """Training data from the simulator: ``samples`` frames, strut ids :data:`TRAIN_STRUTS`."""
-    import numpy as np
-
-    from .datafile import LocalizerData
+def simulate(
+    samples: int, seed: int, multi_share: float = 0.0, randomise: float = 0.0, worlds: int = 16
+) -> Any:
+    """Training data from the simulator: ``samples`` frames, strut ids :data:`TRAIN_STRUTS`; a
+    share ``randomise`` of them from ``worlds`` domain-randomised worlds (:mod:`.randomise`), one
+    training strut each in turn (two response tables per world)."""
     from .dataset import generate
+    from .randomise import concat_padded, generate_randomised
 
-    n_multi = round(samples * multi_share)
+    n_dr = round(samples * randomise)
+    n_nom = samples - n_dr
+    n_multi = round(n_nom * multi_share)
     kw: dict[str, Any] = {
         "strut_ids": TRAIN_STRUTS,
         "variation_seed": TRAIN_VARIATION_SEED,
         "n_nodes": TRAIN_NODES,
     }
-    parts = [generate(samples - n_multi, n_arrays=1, seed=seed, **kw)]
+    parts = []
+    if n_nom - n_multi:
+        parts.append(generate(n_nom - n_multi, n_arrays=1, seed=seed, **kw))
     if n_multi:
         for j, k in enumerate((2, 3, 5)):
             n = n_multi // 3 + (1 if j < n_multi % 3 else 0)
             if n:
                 parts.append(generate(n, n_arrays=k, seed=seed + 1 + j, **kw))
-    if len(parts) == 1:
+    if n_dr:
+        parts.append(
+            generate_randomised(
+                n_dr,
+                TRAIN_STRUTS,
+                TRAIN_VARIATION_SEED,
+                RANDOMISE_SEED + seed,
+                n_worlds=worlds,
+                struts_per_world=1,
+                multi_share=multi_share,
+            )
+        )
+    if len(parts) == 1 and not n_dr:
         return parts[0]
-    a = max(p.max_arrays for p in parts)
-
-    def pad(x: Any, fill: Any) -> Any:
-        if x.shape[1] == a:
-            return x
-        shape = (x.shape[0], a - x.shape[1], *x.shape[2:])
-        return np.concatenate([x, np.full(shape, fill, dtype=x.dtype)], axis=1)
-
-    return LocalizerData(
-        readings=np.concatenate([p.readings for p in parts]),
-        p_n=np.concatenate([pad(p.p_n, np.nan) for p in parts]),
-        n_arrays=np.concatenate([p.n_arrays for p in parts]),
-        triangle=np.concatenate([pad(p.triangle, -1) for p in parts]),
-        sac=np.concatenate([pad(p.sac, np.nan) for p in parts]),
-        meta={"parts": [p.meta for p in parts]},
-    )
+    return concat_padded(parts, {"parts": [p.meta for p in parts]})
 
 
 def run(args: argparse.Namespace) -> int:
@@ -106,6 +136,12 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--epochs must be >= 1, got {args.epochs}")
     if not 0.0 <= args.multi_share <= 1.0:
         raise ConfigError(f"--multi-share must lie in [0, 1], got {args.multi_share}")
+    if not 0.0 <= args.randomise <= 1.0:
+        raise ConfigError(f"--randomise must lie in [0, 1], got {args.randomise}")
+    if args.worlds < 1 or args.select_samples < 0:
+        raise ConfigError("--worlds must be >= 1 and --select-samples >= 0")
+    if args.init is not None and not Path(args.init).is_file():
+        raise ConfigError(f"--init: no such model file: {args.init}")
     from . import datafile
     from .train import TrainConfig, export_onnx, train
 
@@ -123,7 +159,7 @@ def run(args: argparse.Namespace) -> int:
             "file_meta": data.meta,
         }
     else:
-        data = simulate(args.samples, args.seed, args.multi_share)
+        data = simulate(args.samples, args.seed, args.multi_share, args.randomise, args.worlds)
         dataset = {
             "source": "freesn_lab.localizer.dataset.generate",
             "samples": len(data),
@@ -132,15 +168,42 @@ def run(args: argparse.Namespace) -> int:
             "variation_seed": TRAIN_VARIATION_SEED,
             "n_nodes": TRAIN_NODES,
             "seed": args.seed,
+            "randomised_share": args.randomise,
             "generator_meta": data.meta,
+        }
+        if args.randomise:
+            from .randomise import RANGES
+
+            dataset["randomised"] = {"worlds": args.worlds, "ranges": RANGES.to_dict()}
+    select = None
+    if args.select_samples:
+        from .randomise import SELECT_STRUTS, SELECT_VARIATION_SEED, selection_data
+
+        select = selection_data(args.select_samples)
+        dataset["selection_set"] = {
+            "samples": len(select),
+            "strut_ids": list(SELECT_STRUTS),
+            "variation_seed": SELECT_VARIATION_SEED,
+            "source": "freesn_lab.localizer.randomise.selection_data",
         }
     gen_s = time.perf_counter() - t0
     log(f"data: {len(data)} samples in {gen_s:.1f} s")
-    cfg = TrainConfig(epochs=args.epochs, seed=args.seed, width=args.width, threads=args.threads)
-    res = train(data, cfg, log=log)
+    cfg = TrainConfig(
+        epochs=args.epochs,
+        seed=args.seed,
+        width=args.width,
+        threads=args.threads,
+        init=args.init or "",
+        **({"lr": args.lr} if args.lr is not None else {}),
+    )
+    res = train(data, cfg, log=log, select=select)
     cmd = (
         f"freesn train localizer --samples {args.samples} --epochs {args.epochs} "
         f"--seed {args.seed} --width {args.width} --multi-share {args.multi_share}"
+        + (f" --randomise {args.randomise} --worlds {args.worlds}" if args.randomise else "")
+        + (f" --init {args.init}" if args.init else "")
+        + (f" --lr {args.lr}" if args.lr is not None else "")
+        + (f" --select-samples {args.select_samples}" if args.select_samples else "")
         + (f" --data {args.data}" if args.data else "")
     )
     side = export_onnx(
@@ -152,6 +215,7 @@ def run(args: argparse.Namespace) -> int:
         "onnx_sha256": side["onnx_sha256"],
         "train_seconds": side["train_seconds"],
         "val_metrics": side["val_metrics"],
+        **({"select_metrics": side["select_metrics"]} if "select_metrics" in side else {}),
     }
     print(json.dumps(out, indent=2))
     return 0

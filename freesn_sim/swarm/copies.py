@@ -43,6 +43,7 @@ class MultiWorld:
         "wheel_angles",
         "p_n",
         "heading",
+        "variation",
     )
 
     def __init__(self, worlds: list[Any]) -> None:

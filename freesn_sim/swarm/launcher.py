@@ -31,8 +31,11 @@ from protocol.faults import FaultConfig
 from protocol.signing import SwarmKey
 
 from . import metrics
+from .behaviour import BehaviourDriver
 from .clock import run_on_loop
 from .copies import build_copies_world, scenario_copies
+from .motions import ChangeLog, MotionPlayer, phantom_edges, time_budget
+from .operator import Operator
 from .port import NodePort, StrutPort, SwarmWorldPort
 
 
@@ -58,6 +61,17 @@ class SwarmOptions:
     viz_port: int | None = None  # serve the live 3D view (Foxglove WebSocket) on this port
     viz_host: str = "127.0.0.1"
     record: str | None = None  # record the coordinator and the truth to this MCAP file
+    motions: bool = (
+        True  # play the scenario's [[motions]] once identified (freesn_sim.swarm.motions)
+    )
+    #: called with the started coordinator service (freesn swarm: print the status command)
+    on_coordinator: Callable[[Any], None] | None = None
+    #: start this library behaviour (its name) with a signed Behave once identified and fused
+    #: (freesn_sim.swarm.behaviour); the run lasts until it ends, at most this long more (s)
+    behaviour: str | None = None
+    behaviour_budget: float = 1800.0
+    #: > 0: the agents in that many processes, real time (freesn_sim.swarm.workers)
+    workers: int = 0
 
 
 def default_cache_dir() -> str:
@@ -125,6 +139,13 @@ class Swarm:
         self.t_identified: float | None = None
         self.t_fused: float | None = None
         self.world_steps = 0
+        self.changes = ChangeLog()
+        self.operator: Operator | None = None
+        self.player: MotionPlayer | None = None
+        self._motions_task: asyncio.Task[None] | None = None
+        self.t_motions: float | None = None
+        self._motions_end: float | None = None
+        self.behaviour: BehaviourDriver | None = None
 
     # ---------------------------------------------------------------- modules
     def _faults(self, salt: int) -> FaultConfig | None:
@@ -201,6 +222,8 @@ class Swarm:
         )
         await self.coordinator.start()
         self.coordinator_addr = self.coordinator.endpoint.local_addr
+        if self.opts.on_coordinator is not None:
+            self.opts.on_coordinator(self.coordinator)
 
     async def stop_coordinator(self) -> None:
         await self.coordinator.close()
@@ -290,7 +313,38 @@ class Swarm:
             await asyncio.sleep(poll)
         return loop.time() - t0 if predicate() else None
 
+    def agent_address(self, m: pm.ModuleId) -> tuple[str, int]:
+        """Module ``m``'s agent's UDP address (the workers' swarm overrides it)."""
+        ep = self.agents[m].endpoint
+        assert ep is not None
+        return ep.local_addr
+
+    async def start_motions(self) -> None:
+        """Play the scenario's motions (commands through a signed operator client)."""
+        loop = asyncio.get_running_loop()
+
+        self.operator = Operator(self.key, self.agent_address, faults=self._faults(0xFFE))
+        await self.operator.start()
+        self.player = MotionPlayer(self, self.operator, self.t_start)
+        self.t_motions = loop.time()
+        self._motions_task = asyncio.create_task(self.player.run(list(self.scenario.motions)))
+
+    def motions_done(self) -> bool:
+        """No motions to play, or all of them played."""
+        if not (self.opts.motions and self.scenario.motions):
+            return True
+        return self._motions_task is not None and self._motions_task.done()
+
     async def teardown(self) -> None:
+        if self._motions_task is not None:
+            if not self._motions_task.done():
+                self._motions_task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._motions_task
+        if self.operator is not None:
+            await self.operator.close()
+        if self.behaviour is not None:
+            await self.behaviour.close()
         for a in list(self.agents):
             await self.stop_agent(a)
         await self.stop_coordinator()
@@ -305,10 +359,17 @@ class Swarm:
         ``duration``, evaluate, :meth:`teardown`."""
         loop = asyncio.get_running_loop()
         await self.setup()
-        end = self.t_start + self.opts.duration
+        motions = list(self.scenario.motions) if self.opts.motions else []
+        end = self.t_start + self.opts.duration + time_budget(motions, SPEC.lifter_speed)
         while loop.time() < end:
             await asyncio.sleep(0.1)
             now = loop.time()
+            self.changes.poll(now - self.t_start, self.world, self.coordinator.core)
+            if self.behaviour is not None and self.behaviour.poll(now):
+                # while it runs; afterwards time to be identified and settle again
+                budget_end = self.behaviour.t_sent + self.opts.behaviour_budget
+                end = max(end, min(now + self.opts.settle_after + 30.0, budget_end))
+                continue  # running: the topology changes under it
             if not self.done():
                 self.t_identified = self.t_fused = None
                 continue
@@ -316,16 +377,37 @@ class Swarm:
                 self.t_identified = now
             if self.t_fused is None and self.coordinator.core.fusion_runs > 0:
                 self.t_fused = now
-            if (
-                self.opts.stop_when_done
-                and self.t_fused is not None
-                and now - self.t_fused >= self.opts.settle_after
-            ):
+            settled = self.t_fused is not None and now - self.t_fused >= self.opts.settle_after
+            if motions and self._motions_task is None and settled:
+                await self.start_motions()
+                continue
+            if self.opts.behaviour and self.behaviour is None and settled:
+                self.behaviour = BehaviourDriver(self, self.opts.behaviour)
+                await self.behaviour.start(now)
+                end = max(end, now + 1.0)
+                continue
+            if self.behaviour is not None:  # ended: identified, fused and settled again
+                self.t_fused = max(self.t_fused or now, self.behaviour.t_ended or now)
+                settled = now - self.t_fused >= self.opts.settle_after
+            if self.motions_done() and self._motions_task is not None:
+                # after the motions: identified, fused and settled again before stopping
+                self.t_fused = max(self.t_fused or now, self._motions_end or now)
+                self._motions_end = self._motions_end or now
+                settled = now - self.t_fused >= self.opts.settle_after
+            if self.opts.stop_when_done and settled and self.motions_done():
                 break
         res = self.results(loop.time() - self.t_start)
         res["wall_time_s"] = round(time.perf_counter() - self._wall0, 3)
         res["field_table_wall_s"] = round(self._wall_prep, 3)
         res["run_cpu_s"] = round(time.process_time() - self._cpu_run0, 3)
+        res["changes"] = self.changes.as_list()
+        res["phantom"] = phantom_edges(self.world, self.coordinator.core)
+        res["static_position_rms_mm"] = self.changes.static_position_rms_mm
+        if self.player is not None:
+            res["motions"] = [r.as_dict() for r in self.player.records]
+        if self.behaviour is not None:
+            res["behaviour"] = self.behaviour.results(self.changes)
+        res["refused_ids"] = len(self.coordinator.core.refused)
         if (world_stats := getattr(self.world, "stats", None)) is not None:
             res["world"] = {"kind": self.opts.world, **world_stats()}  # physics: violation
         await self.teardown()
@@ -362,4 +444,8 @@ class Swarm:
 
 def run_swarm(opts: SwarmOptions, localizer: Any = None) -> dict[str, Any]:
     """Run one swarm to completion and return the results dict."""
+    if opts.workers > 0:  # agents in worker processes, real time
+        from .workers import run_worker_swarm
+
+        return run_worker_swarm(opts)
     return run_on_loop(Swarm(opts, localizer).run(), opts.realtime)

@@ -1,12 +1,12 @@
 """The simulated hardware: what each module's ``sim`` HAL backend reads and drives.
 
-:class:`SwarmWorldPort` owns the sensor models of every module — the MLX90393 arrays over the
-pose field model (:class:`~freesn_sim.swarm.fields.FieldTables`), the MPU6050s and the wheel
-encoders — and forwards wheel and lifter commands to the world.  No agent gets it: each agent's
-HAL gets a facade bound to its own module (:meth:`SwarmWorldPort.facade`) — :class:`NodePort`
-(implements :class:`freesn_agent.hal.sim.NodeSimPort`) or :class:`StrutPort` (implements
-:class:`freesn_agent.hal.sim.StrutSimPort`) — which exposes that module's sensors and actuators
-and nothing else.
+:class:`SwarmWorldPort` owns the sensor chips of every module (:mod:`.chips`: the MLX90393
+arrays over the pose field model, :class:`~freesn_sim.swarm.fields.FieldTables`, the MPU6050s
+and the wheel encoders) and forwards wheel and lifter commands to the world.  No agent gets it:
+each agent's HAL gets a facade bound to its own module (:meth:`SwarmWorldPort.facade`) —
+:class:`NodePort` (implements :class:`freesn_agent.hal.sim.NodeSimPort`) or :class:`StrutPort`
+(implements :class:`freesn_agent.hal.sim.StrutSimPort`) — which exposes that module's sensors
+and actuators and nothing else.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from numpy.typing import NDArray
 from freesn_agent.ids import Side
 from freesn_agent.spec import SPEC, ModuleSpec
 
+from .chips import NodeChips, StrutChips
 from .fields import FieldTables
 
 F64 = NDArray[np.float64]
@@ -38,25 +39,14 @@ class SwarmWorldPort:
         cache_dir: str | Path | None = None,
         key_extra: str = "",
     ) -> None:
-        from ..sensors import Mlx90393ArrayModel, Mpu6050Model, WheelEncoder
-
         self.world = world
         self.spec = spec
         # the connector tables serve any pose: neither the identification swing nor the
         # scenario (key_extra) enters them (FieldTables docstring)
         self.fields = FieldTables(world, spec, l_max=l_max, cache_dir=cache_dir)
-        self.mlx = {
-            n: Mlx90393ArrayModel(np.random.default_rng([seed, 1, n])) for n in world.node_ids
-        }
-        self.imu_n = {n: Mpu6050Model(np.random.default_rng([seed, 2, n])) for n in world.node_ids}
-        self.imu_s = {s: Mpu6050Model(np.random.default_rng([seed, 3, s])) for s in world.strut_ids}
-        self.enc = {
-            (s, side, w): WheelEncoder(np.random.default_rng([seed, 4, s, int(side), w]))
-            for s in world.strut_ids
-            for side in Side
-            for w in (0, 1)
-        }
-        self._imu_t: dict[tuple[str, int], float] = {}
+        # each module's own chips (seeded by module id: the same readings in a worker process)
+        self.node_chips = {n: NodeChips(seed, n) for n in world.node_ids}
+        self.strut_chips = {s: StrutChips(seed, s) for s in world.strut_ids}
 
     def prepare(self) -> None:
         """Build (or load) every node's field table now."""
@@ -77,40 +67,27 @@ class SwarmWorldPort:
     # ---------------------------------------------------------------- sensors
     def node_magnetometers(self, node_id: int) -> F64:
         """(42, 3) T, sensor frames M_m (sensor model applied: noise, LSB, clipping)."""
-        readings, _dead = self.mlx[node_id].read(self.fields.field_n(node_id))
-        return readings
-
-    def _dt(self, key: tuple[str, int]) -> float:
-        t = float(self.world.time)
-        last = self._imu_t.get(key)
-        self._imu_t[key] = t
-        return 0.01 if last is None or t - last <= 0.0 else t - last
+        return self.node_chips[node_id].magnetometers(self.fields.field_n(node_id))
 
     def node_imu(self, node_id: int) -> tuple[F64, F64]:
         """(accel m/s², gyro rad/s) of the node body."""
         w = self.world
-        g, a = self.imu_n[node_id].read(
-            w.omega_n(node_id), w.specific_force_n(node_id), self._dt(("n", node_id))
+        return self.node_chips[node_id].imu(
+            w.omega_n(node_id), w.specific_force_n(node_id), float(w.time)
         )
-        return a, g
 
     def strut_imu(self, strut_id: int) -> tuple[F64, F64]:
         """(accel m/s², gyro rad/s) of the strut body."""
         w = self.world
-        g, a = self.imu_s[strut_id].read(
-            w.omega_s(strut_id), w.specific_force_s(strut_id), self._dt(("s", strut_id))
+        return self.strut_chips[strut_id].imu(
+            w.omega_s(strut_id), w.specific_force_s(strut_id), float(w.time)
         )
-        return a, g
 
     def strut_encoders(self, strut_id: int) -> F64:
         """(2, 2) cumulative wheel angles, rad, [side, (left, right)]."""
-        out = np.zeros((2, 2))
-        for side in Side:
-            ang = self.world.wheel_angles(strut_id, side)
-            for k in (0, 1):
-                e = self.enc[(strut_id, side, k)]
-                out[int(side), k] = e.update(float(ang[k])) * e.rad_per_count
-        return out
+        w = self.world
+        ang = [w.wheel_angles(strut_id, side) for side in Side]
+        return self.strut_chips[strut_id].encoders(np.asarray(ang, dtype=np.float64))
 
     # ---------------------------------------------------------------- actuators
     def strut_set_wheels(self, strut_id: int, side: Side, left: float, right: float) -> None:

@@ -40,7 +40,7 @@ class World(WorldView):
     ``KINEMATICS.md``.
     """
 
-    DEFAULT_ATTACH_DISTANCE = 0.003  # m
+    DEFAULT_ATTACH_DISTANCE = 0.008  # m (KINEMATICS.md: the lowered magnets pull a connector in)
     DEFAULT_ATTACH_HEIGHT = 0.005  # m
     DEFAULT_DETACH_HEIGHT = 0.008  # m
     DEFAULT_CLOSURE_TOL = 1e-9  # m
@@ -220,6 +220,27 @@ class World(WorldView):
         if c.node is not None:
             c.node = None
             self._state.topo = None
+
+    def carry(self, strut_id: int, position: ArrayLike, q_w_s: ArrayLike) -> None:
+        """Put strut ``strut_id`` (both connectors free) at ``position`` ``(3,)`` m with
+        orientation ``q_w_s`` ``(4,)``: a person carrying it (the scenario motions ``remove`` and
+        ``replace``).  The move happens between two steps (the next step's velocity is taken from
+        the new position), so the IMU does not see the carrying itself.  Raises ``ValueError`` if
+        a connector is attached."""
+        st = self._state
+        rs = st.row_s(strut_id)
+        for side in Side:
+            node = st.conn[(strut_id, side)].node
+            if node is not None:
+                raise ValueError(f"strut {strut_id} {side.name.lower()} is on node {node}")
+        q = quat.normalize(np.asarray(q_w_s, dtype=np.float64))
+        r, p = st.r.copy(), st.p.copy()
+        r[rs] = quat.to_matrix(q)
+        p[rs] = np.asarray(position, dtype=np.float64)
+        st.r, st.p = r, p
+        st.placed[rs] = True
+        st.q_cache = None
+        st.topo = None
 
     def set_fixed(self, kind: str, ident: int, fixed: bool) -> None:
         """Hold (``fixed=True``) or release module ``(kind, ident)``; kind "node" or "strut"."""

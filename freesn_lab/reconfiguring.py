@@ -1,0 +1,220 @@
+"""Geometry of the Fig. 17 self-reconfiguration: the start configuration (scenario ``fig17``) and
+the behaviour ``fig17-reconfigure`` (library meta-tasks, Sec. V-B), written out as
+``freesn_sim/scenarios/fig17.toml`` and ``freesn_coordinator/behaviours/fig17-reconfigure.toml``.
+
+Sec. VII-A gives the counts and the story, not the geometry: seven struts and four nodes are
+assembled by hand and identified; "the modules converge towards the center, completing two
+connections and one disconnection to form the three-legged vehicle configuration"; the vehicle
+"stands up and then moves forward using the wheels".  Read here (an assumption, stated so that it
+can be replaced when the figure's geometry is known):
+
+* **start** (Fig. 17 (a)–(c)): everything on the table — nodes ``a b c`` a triangle of edge
+  ``a_e = 2 l_S`` (struts ``s1 a→b``, ``s3 c→a``), node ``d`` beyond the edge ``b–c`` (struts
+  ``s5 b→d``, ``s6 c→d``); strut ``s2`` on ``b`` with its free end on ``c`` but its magnets
+  lifted (10 mm: not attached); strut ``s4`` on ``a``, free (magnets lifted too), raised 30°
+  from the vertical towards the edge ``b–c``;
+  strut ``s7`` upright on ``d``;
+* **connection 1** (d): ``s2`` lowers its magnets onto ``c`` (the attraction pulls it on);
+* **stand up** (e)–(f): the mast ``s7`` leans forward over ``d`` and the triangle ``a b c`` turns
+  about the edge ``b–c`` (hinge turns of ``s1`` on ``b`` and ``s3`` on ``c``) until ``a`` stands
+  over ``b c d`` — the tetrahedron's three legs ``s1 s3 s4`` meet at ``a``;
+* **connection 2** (g): the free ``s4`` points at ``d`` and captures it;
+* **disconnection**: the mast ``s7`` lays itself down ahead of ``d`` and lets go, so that the
+  feet ``b c d`` carry only the vehicle's own struts — the *three-legged vehicle*: body node
+  ``a`` on the legs ``s1 s3 s4``, feet ``b c d`` braced by ``s2 s5 s6``;
+* **drive** (h)–(i): the feet roll on the table as its wheels: every vehicle on a foot (nine)
+  turns its strut about the rolling axis ``−y`` relative to the foot by ``D / r_n`` (a hinge
+  task by angle: heading normal to the axis, constant Eq. 26 wheel speeds), so the struts
+  translate and the vehicle moves ``D`` forward (+x).  ``D`` = 0.30 m; the vehicle's own centre
+  of mass moves the same, the whole world's less (the mast stays behind).
+
+Run ``python -m freesn_lab.reconfiguring scenario|behaviour`` to print the files.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+
+import numpy as np
+from numpy.typing import NDArray
+
+from freesn_agent.spec import SPEC
+
+from .rolling import EDGE, SYNC, _change, _hinge_angle, _unit
+
+F64 = NDArray[np.float64]
+
+R_N = 0.06  # m, node centre height on the table (r_n, Table I)
+DRIVE_M = 0.30  # m, forward travel of the drive
+DRIVE_RATE_DEG_S = 14.0  # hinge rate of the nine foot vehicles while driving
+NODE_IDS = {"a": 1, "b": 2, "c": 3, "d": 4}
+NODES = {
+    "a": np.array([-EDGE * math.sqrt(3) / 2, 0.0, R_N]),
+    "b": np.array([0.0, -EDGE / 2, R_N]),
+    "c": np.array([0.0, EDGE / 2, R_N]),
+    "d": np.array([EDGE * math.sqrt(3) / 2, 0.0, R_N]),
+}
+#: strut name -> (id, lower node, upper node or None) in the start configuration
+STRUTS: dict[str, tuple[int, str, str | None]] = {
+    "s1": (1, "a", "b"),
+    "s2": (2, "b", None),  # free end on c, magnets lifted
+    "s3": (3, "c", "a"),
+    "s4": (4, "a", None),
+    "s5": (5, "b", "d"),
+    "s6": (6, "c", "d"),
+    "s7": (7, "d", None),  # the mast
+}
+LIFTED = 0.010  # m, s2's and s4's upper magnets at the start (above the 5 mm capture height)
+
+
+def _side_on(strut: str, node: str) -> str:
+    _, lo, up = STRUTS[strut]
+    if lo == node:
+        return "lower"
+    if up == node or strut in ("s2", "s4"):  # the free ends that connect
+        return "upper"
+    raise KeyError((strut, node))
+
+
+def _vec(v: F64) -> str:
+    return ", ".join(f"{c:.6f}" for c in _unit(v))
+
+
+def _vehicle(strut: str, node: str, target: F64) -> str:
+    return (
+        f'[[task]]\nkind = "vehicle"\nstrut = "{strut}"\nside = "{_side_on(strut, node)}"\n'
+        f'target = [{_vec(target)}]\nframe = "H"\n'
+    )
+
+
+def _hinge(strut: str, node: str, axis: F64, target: F64 | None = None,
+           angle_deg: float | None = None, rate_deg_s: float | None = None) -> str:  # fmt: skip
+    out = f'[[task]]\nkind = "hinge"\nstrut = "{strut}"\nside = "{_side_on(strut, node)}"\n'
+    out += f"axis = [{_vec(axis)}]\n"
+    if target is not None:
+        out += f"target = [{_vec(target)}]\n"
+    else:
+        out += f"angle_deg = {angle_deg:.4f}\n"
+    if rate_deg_s is not None:
+        out += f"rate_deg_s = {rate_deg_s:g}\n"
+    return out + 'frame = "H"\n'
+
+
+def _magnet(strut: str, side: str, h: float) -> str:
+    return f'[[task]]\nkind = "magnet"\nstrut = "{strut}"\nside = "{side}"\nheight_m = {h}\n'
+
+
+def scenario_toml() -> str:
+    """The ``fig17`` scenario's text (the start configuration above)."""
+    out = [
+        'name = "fig17"',
+        'description = "Fig. 17 self-reconfiguration start: seven struts and four nodes laid on '
+        'the table by hand"',
+        'reference = "Sec. VII-A, Fig. 17(a)-(c)"',
+        'notes = """',
+        "Generated by `python -m freesn_lab.reconfiguring scenario` (the reading of Fig. 17 is in",
+        "freesn_lab/reconfiguring.py).  Nodes 1-3 (a, b, c) a triangle of edge 2 l_S = 0.197 m,",
+        "node 4 (d) beyond its edge 2-3, all resting on the table; struts 1 (1->2), 3 (3->1),",
+        "5 (2->4), 6 (3->4) lie flat; strut 2 on node 2 reaches node 3 with its upper magnets",
+        "lifted 10 mm (not attached); strut 4 on node 1 is free (magnets lifted), 30 deg from",
+        "upright towards the edge 2-3; strut 7 stands on node 4.  The behaviour",
+        "`fig17-reconfigure` connects strut 2 to node 3, stands node 1 up over 2-3-4, connects",
+        'strut 4 to node 4, lets strut 7 go and drives the vehicle 0.3 m along +x."""',
+        "",
+    ]
+    for n, p in NODES.items():
+        xyz = ", ".join(repr(float(c)) for c in p)
+        out += ["[[nodes]]", f"id = {NODE_IDS[n]}", f"position = [{xyz}]", "fixed = true", ""]
+    for _, (sid, _, _) in STRUTS.items():
+        out += ["[[struts]]", f"id = {sid}"]
+        if sid in (2, 4):  # the free ends that connect later: lifted until then
+            out.append(f"magnet_height = [0.0, {LIFTED}]")
+    out.append("")
+    free_dir = {"s2": NODES["c"] - NODES["b"], "s4": np.array([0.5, 0.0, 0.866]),
+                "s7": np.array([0.0, 0.0, 1.0])}  # fmt: skip
+    for name, (sid, lo, up) in STRUTS.items():
+        out += ["[[connections]]", f"strut = {sid}", 'side = "lower"', f"node = {NODE_IDS[lo]}"]
+        if up is None:
+            out.append(f"p_n = [{_vec(free_dir[name])}]")
+        else:
+            out += ["[[connections]]", f"strut = {sid}", 'side = "upper"', f"node = {NODE_IDS[up]}"]
+        out.append("")
+    return "\n".join(out)
+
+
+def behaviour_toml(drive_m: float = DRIVE_M) -> str:
+    """The ``fig17-reconfigure`` behaviour's text."""
+    pos = {k: v.copy() for k, v in NODES.items()}
+    up = np.array([0.0, 0.0, 1.0])
+    nf = np.array([1.0, 0.0, 0.0])  # forward: the hinge b–c's outward normal, towards d
+    lines = [
+        "# Generated by `python -m freesn_lab.reconfiguring behaviour` (the reading of Fig. 17 is",
+        "# in freesn_lab/reconfiguring.py).  Fig. 17 self-reconfiguration on the fig17 scenario.",
+        "[behaviour]",
+        'name = "reconfigure"',
+        'description = "Fig. 17: two connections and one disconnection into the three-legged '
+        'vehicle, which stands up and drives forward"',
+        "step_timeout_s = 120.0",
+        "",
+        "[configuration]",
+        'nodes = ["a", "b", "c", "d"]',
+        "struts = [",
+    ]
+    for name, (_, lo, hi) in STRUTS.items():
+        upper = f', upper = "{hi}"' if hi else ""
+        lines.append(f'  {{ name = "{name}", lower = "{lo}"{upper} }},')
+    lines += ["]", ""]
+    out = "\n".join(lines) + "\n"
+    # connection 1: s2's lifted magnets come down onto c
+    out += "# ---- connection 1: s2 onto c\n"
+    out += _magnet("s2", "upper", 0.0) + _change("connect", "s2", "upper", "c") + SYNC
+    # stand up: the mast leans forward, the arm lies towards the hinge, a turns over b-c
+    out += "# ---- stand up: a turns about b-c over b c d\n"
+    out += _vehicle("s7", "d", up + 0.3 * nf)
+    out += _vehicle("s4", "a", nf) + SYNC  # horizontal: least moment about the hinge
+    out += _vehicle("s7", "d", nf + 0.2 * up) + SYNC
+    u = _unit(pos["c"] - pos["b"])
+    tri = (pos["b"] + pos["c"] + pos["d"]) / 3
+    a_new = tri + np.array([0.0, 0.0, EDGE * math.sqrt(2.0 / 3.0)])
+    assert abs(_hinge_angle(pos["b"], u, pos["a"], a_new)) > 1.0
+    out += _hinge("s1", "b", u, a_new - pos["b"]) + _hinge("s3", "c", u, a_new - pos["c"]) + SYNC
+    pos["a"] = a_new
+    # connection 2: the free s4 points at d and captures it
+    out += "# ---- connection 2: s4 onto d\n"
+    out += _vehicle("s4", "a", pos["d"] - pos["a"]) + SYNC
+    out += _magnet("s4", "upper", 0.0) + _change("connect", "s4", "upper", "d") + SYNC
+    # disconnection: the mast lies down ahead of d and lets go
+    out += "# ---- disconnection: s7 lies down and lets go of d\n"
+    out += _vehicle("s7", "d", nf - 0.12 * up) + SYNC
+    out += _magnet("s7", "lower", 0.010) + _change("disconnect", "s7", "lower") + SYNC
+    # drive: the nine vehicles on the feet roll them about -y (strut w.r.t. foot: -ω ŷ)
+    out += f"# ---- drive {drive_m:g} m forward on the feet b c d\n"
+    angle = math.degrees(drive_m / SPEC.node_radius)
+    axis = np.array([0.0, -1.0, 0.0])
+    for foot in ("b", "c", "d"):
+        for name, (_, lo, hi) in STRUTS.items():
+            ends = {lo, hi, {"s2": "c", "s4": "d"}.get(name)}
+            if foot in ends and name != "s7":
+                out += _hinge(name, foot, axis, angle_deg=angle, rate_deg_s=DRIVE_RATE_DEG_S)
+    out += SYNC
+    out += '[[task]]\nkind = "wait"\nseconds = 2.0\n'
+    return out
+
+
+def expected_edges_final() -> list[tuple[int, int | None, int | None]]:
+    """``(strut, lower, upper)`` of the three-legged vehicle (ids), with the mast let go."""
+    ends = {"s2": "c", "s4": "d"}
+    out: list[tuple[int, int | None, int | None]] = []
+    for name, (sid, lo, up) in STRUTS.items():
+        if name == "s7":
+            out.append((sid, None, None))
+            continue
+        hi = up or ends[name]
+        out.append((sid, NODE_IDS[lo], NODE_IDS[hi]))
+    return sorted(out)
+
+
+if __name__ == "__main__":
+    what = sys.argv[1] if len(sys.argv) > 1 else "behaviour"
+    print(scenario_toml() if what == "scenario" else behaviour_toml(), end="")

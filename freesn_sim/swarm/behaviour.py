@@ -1,0 +1,159 @@
+"""``freesn swarm --behaviour NAME``: the operator starts a library behaviour (Sec. V-B, Fig. 11)
+on the identified swarm and the swarm reports how it went.
+
+The operator (:class:`~freesn_sim.swarm.operator.Operator`, a signed CLIENT endpoint, as
+``freesn behave`` is) sends ``Behave START NAME`` to the coordinator once the swarm is
+identified and fused; the coordinator's :class:`~freesn_coordinator.behave.BehaviourRunner`
+maps it onto the live topology and runs it through the agents.  Which mapping: the operator
+stands in for a person who looks at the structure; it picks the mapping that binds the
+behaviour's nodes, in file order, to the scenario's node ids in increasing order (the shipped
+``fig17`` / ``fig18`` scenarios and behaviours are written that way), else the first.
+
+:meth:`BehaviourDriver.results` gives the outcome (phase and detail as the coordinator reports
+them), per-step times, the configuration changes the world made and how long the coordinator
+took to identify each (from the swarm's :class:`~freesn_sim.swarm.motions.ChangeLog`), and the
+structure's centre-of-mass travel (m, W; Table I masses).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from protocol import messages as pm
+
+from .operator import Operator
+
+__all__ = ["BehaviourDriver", "centre_of_mass"]
+
+
+def centre_of_mass(world: Any) -> list[float]:
+    """``[x, y, z]`` m: the structure's centre of mass in W (Table I masses)."""
+    spec = world.spec
+    p = [spec.node_mass * world.node_position(n) for n in world.node_ids]
+    p += [spec.strut_mass * world.strut_position(s) for s in world.strut_ids]
+    total = spec.node_mass * len(world.node_ids) + spec.strut_mass * len(world.strut_ids)
+    return [float(x) for x in np.sum(p, axis=0) / total]
+
+
+class BehaviourDriver:
+    """Starts behaviour ``name`` on ``swarm`` (a :class:`~freesn_sim.swarm.launcher.Swarm`) and
+    follows it; :meth:`poll` says whether it is still running."""
+
+    def __init__(self, swarm: Any, name: str) -> None:
+        self.swarm = swarm
+        self.name = name
+        self.operator: Operator | None = None
+        self.command_id: int | None = None
+        self.mapping_index = 0
+        self.mappings = 0
+        self.t_sent = 0.0
+        self.t_started: float | None = None
+        self.t_ended: float | None = None
+        self.com_start: list[float] = []
+        self.com_end: list[float] = []
+        self.phase = "NOT STARTED"
+        self.detail = ""
+
+    def _address_of(self, m: pm.ModuleId) -> tuple[str, int]:
+        sw = self.swarm
+        if m == pm.ModuleId.coordinator():
+            host, port = sw.coordinator.endpoint.local_addr[:2]
+            return (str(host), int(port))
+        ep = sw.agents[m].endpoint
+        assert ep is not None
+        host, port = ep.local_addr[:2]
+        return (str(host), int(port))
+
+    def _choose_mapping(self) -> int:
+        core = self.swarm.coordinator.core
+        runner = core.behave
+        b = runner.library.get(self.name)
+        maps: list[Any] = next(
+            (m for bb, m in runner.matching(core.topology) if bb.name == self.name), []
+        )
+        self.mappings = len(maps)
+        if b is None:
+            return 0
+        want = sorted(self.swarm.world.node_ids)[: len(b.nodes)]
+        for i, m in enumerate(maps):
+            if [m.nodes[n] for n in b.nodes] == want:
+                return i
+        return 0
+
+    async def start(self, now: float) -> None:
+        """Send ``Behave START`` from a signed operator endpoint."""
+        self.operator = Operator(self.swarm.key, self._address_of, num=8)
+        await self.operator.start()
+        self.mapping_index = self._choose_mapping()
+        msg = pm.Behave(0, pm.BehaveAction.START, self.name, self.mapping_index)
+        self.command_id = self.operator.command(now, pm.ModuleId.coordinator(), msg)
+        self.t_sent = now
+        self.com_start = centre_of_mass(self.swarm.world)
+        self.phase = "SENT"
+
+    def poll(self, now: float) -> bool:
+        """Whether the behaviour is (about to be) running; records its end."""
+        if self.t_ended is not None or self.operator is None:
+            return False
+        ack = self.operator.acks.get(self.command_id or -1)
+        if ack is not None and ack.status != "OK":
+            self.phase, self.detail = f"REFUSED ({ack.status})", ack.detail
+            self._end(now)
+            return False
+        run = self.swarm.coordinator.core.behave.run
+        if run is None or run.behaviour.name != self.name:
+            if now - self.t_sent > 10.0:
+                self.phase, self.detail = "NOT STARTED", "no run 10 s after Behave"
+                self._end(now)
+                return False
+            return True
+        if self.t_started is None:
+            self.t_started = run.started
+        self.phase, self.detail = run.phase.name, run.detail
+        if run.phase is pm.BehaviourPhase.RUNNING:
+            return True
+        self._end(now)
+        return False
+
+    def _end(self, now: float) -> None:
+        self.t_ended = now
+        self.com_end = centre_of_mass(self.swarm.world)
+
+    def results(self, changes: Any) -> dict[str, Any]:
+        """The JSON block of ``freesn swarm --behaviour`` (see the module docstring)."""
+        run = self.swarm.coordinator.core.behave.run
+        t0 = self.swarm.t_start
+        steps = []
+        if run is not None and run.behaviour.name == self.name:
+            for k, (a, b) in enumerate(run.step_times):
+                steps.append({
+                    "index": k,
+                    "start_s": round(a - t0, 3),
+                    "duration_s": None if b is None else round(b - a, 3),
+                })  # fmt: skip
+        com_end = self.com_end or centre_of_mass(self.swarm.world)
+        travel = [b - a for a, b in zip(self.com_start, com_end, strict=True)]
+        start = self.t_started if self.t_started is not None else self.t_sent
+        changes_in = [c.as_dict() for c in changes.changes if self.t_sent - t0 <= c.t]
+        return {
+            "name": self.name,
+            "phase": self.phase,
+            "detail": self.detail,
+            "mapping": self.mapping_index,
+            "mappings": self.mappings,
+            "started_at_s": round(start - t0, 3),
+            "took_s": None if self.t_ended is None else round(self.t_ended - start, 3),
+            "steps": steps,
+            "changes": changes_in,
+            "changes_identified": sum(1 for c in changes_in if c["identified_after_s"] is not None),
+            "com_start_m": self.com_start,
+            "com_end_m": com_end,
+            "com_travel_m": travel,
+            "com_travel_horizontal_m": float(np.hypot(travel[0], travel[1])) if travel else None,
+        }
+
+    async def close(self) -> None:
+        if self.operator is not None:
+            await self.operator.close()

@@ -1,0 +1,297 @@
+"""``freesn swarm --workers N``: the agents in N worker processes, the world and the coordinator
+in this one, every boundary a real one.
+
+* **Agents** run in worker processes (:mod:`.workerproc`), each the same
+  :class:`freesn_agent.runtime.AgentRuntime` as in the single-process swarm, on its own
+  127.0.0.1 UDP port; agents and coordinator talk signed UDP across processes.
+* **World** (this process): :class:`~.worldserver.WorldServer` steps it every ``world_dt`` and
+  sends each worker, over its own ``multiprocessing`` pipe, the truth of that worker's modules
+  only; the workers send back actuator commands.  The chips (sensor models) run next to their
+  agents, seeded by module id.
+* **Coordinator** (this process): :class:`freesn_coordinator.daemon.CoordinatorService`, as in
+  the single-process swarm; identification, fusion and the figures are read from it.
+* **Time**: real time (``CLOCK_MONOTONIC``, which every process shares).  The virtual clock of
+  :mod:`.clock` jumps when *its* loop is idle, which several processes cannot agree on without a
+  barrier per timer; so ``--workers`` always runs against the wall clock, and whether the swarm
+  kept up is measured (each process's event-loop lag, magnetometer reads achieved, world steps)
+  rather than assumed.
+
+Modules go to workers round-robin, nodes first (a node's localizer costs several struts).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import pickle
+import socket
+import subprocess
+import sys
+import time
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+
+from protocol import messages as pm
+
+from .launcher import Swarm, SwarmOptions
+from .workerproc import THREAD_ENV, WorkerSpec
+from .worldserver import PortLayout, WorldServer
+
+#: seconds to wait for a worker to start its agents / to report and exit
+START_TIMEOUT_S = 120.0
+STOP_TIMEOUT_S = 30.0
+
+
+def _no_local_agents(swarm: Any, node: int) -> Any:
+    raise RuntimeError("--workers: the agents run in the worker processes")
+
+
+def assign(node_ids: list[int], strut_ids: list[int], n: int) -> list[PortLayout]:
+    """Round-robin split of the modules over ``n`` workers (nodes, then struts)."""
+    return [PortLayout(node_ids[i::n], strut_ids[i::n]) for i in range(n)]
+
+
+def spawn_worker(env: dict[str, str]) -> tuple[subprocess.Popen[bytes], Connection]:
+    """Start one worker: a fresh interpreter (no forked event loop, sockets or BLAS threads)
+    running :mod:`.workerproc`, with one end of a socket pair as its pipe."""
+    mine, theirs = socket.socketpair()
+    with theirs:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "freesn_sim.swarm.workerproc", str(theirs.fileno())],
+            pass_fds=(theirs.fileno(),),
+            env=env,
+        )
+    return p, Connection(mine.detach())
+
+
+def _pct(xs: list[float], q: float) -> float | None:
+    return None if not xs else round(float(np.percentile(xs, q)) * 1e3, 3)
+
+
+class WorkerSwarm(Swarm):
+    """A :class:`~.launcher.Swarm` whose agents run in ``opts.workers`` processes."""
+
+    def __init__(self, opts: SwarmOptions) -> None:
+        if opts.workers < 1:
+            raise ValueError("WorkerSwarm needs opts.workers >= 1")
+        super().__init__(opts, localizer_factory=_no_local_agents)
+        self.layouts = assign(list(self.world.node_ids), list(self.world.strut_ids), opts.workers)
+        self.server = WorldServer(
+            self.world, self.port.fields, self.layouts, opts.world_dt, read_period=1.0 / 20.0
+        )
+        self.procs: list[Any] = []
+        self.conns: list[Any] = []
+        self.addresses: dict[pm.ModuleId, tuple[str, int]] = {}
+        self.worker_reports: dict[int, dict[str, Any]] = {}
+        self._addr_waits: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._stats_waits: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self._lags: list[float] = []
+        self._step_wall = 0.0
+
+    # ---------------------------------------------------------------- world port
+    def _on_readable(self, i: int) -> None:
+        conn = self.conns[i]
+        while conn.poll():
+            try:
+                data = conn.recv_bytes()
+            except (EOFError, OSError):
+                asyncio.get_running_loop().remove_reader(conn.fileno())
+                for waits in (self._addr_waits, self._stats_waits):
+                    f = waits.get(i)
+                    if f is not None and not f.done():
+                        f.set_exception(RuntimeError(f"swarm worker {i} exited"))
+                return
+            tag, body = data[:1], data[1:]
+            if tag == b"C":
+                self.server.apply(np.frombuffer(body, dtype=np.float64))
+            elif tag == b"P":
+                msg = pickle.loads(body)
+                waits = self._addr_waits if msg["op"] == "addrs" else self._stats_waits
+                f = waits.get(i)
+                if f is not None and not f.done():
+                    f.set_result(msg)
+
+    async def _world_loop(self) -> None:
+        """Step the world every ``world_dt`` of wall time and serve the snapshots."""
+        loop = asyncio.get_running_loop()
+        dt = self.opts.world_dt
+        nxt = loop.time()
+        while True:
+            t0 = time.perf_counter()
+            for conn, snap in zip(self.conns, self.server.step(loop.time()), strict=True):
+                with contextlib.suppress(BrokenPipeError, OSError):
+                    conn.send_bytes(b"S" + snap.tobytes())
+            self.world_steps += 1
+            self._step_wall += time.perf_counter() - t0
+            nxt += dt
+            await asyncio.sleep(max(0.0, nxt - loop.time()))
+
+    async def _lag_probe(self, period: float = 0.05) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            t = loop.time()
+            await asyncio.sleep(period)
+            self._lags.append(loop.time() - t - period)
+
+    # ---------------------------------------------------------------- agents
+    def _spec(self, i: int, layout: PortLayout) -> WorkerSpec:
+        agents = []
+        for kind, ids in (("node", layout.node_ids), ("strut", layout.strut_ids)):
+            for mid in ids:
+                cfg = self.agent_config(kind, mid)
+                me = cfg.me
+                agents.append((kind, mid, cfg, self._epoch(me), self._faults(int(me.packed))))
+        return WorkerSpec(
+            index=i,
+            seed=self.opts.seed,
+            layout=layout,
+            agents=agents,
+            secret=self.key.secret,
+            key_id=self.key.key_id,
+            first_snapshot=self.server.snapshots()[i].tobytes(),
+        )
+
+    async def start_workers(self) -> None:
+        """Spawn the workers, hand each its spec, gather the agents' addresses, then send every
+        worker the whole address book (the swarm's "hosts file")."""
+        loop = asyncio.get_running_loop()
+        env = dict(os.environ)
+        for k in THREAD_ENV:  # one BLAS/OpenMP thread per worker (issue 16 item 1)
+            env.setdefault(k, "1")
+        for i, layout in enumerate(self.layouts):
+            p, parent = spawn_worker(env)
+            self.procs.append(p)
+            self.conns.append(parent)
+            self._addr_waits[i] = loop.create_future()
+            loop.add_reader(parent.fileno(), self._on_readable, i)
+            parent.send_bytes(b"P" + pickle.dumps(self._spec(i, layout)))
+        for i in range(len(self.layouts)):
+            msg = await asyncio.wait_for(self._addr_waits[i], START_TIMEOUT_S)
+            for packed, addr in msg["addrs"].items():
+                self.addresses[pm.ModuleId.from_packed(packed)] = tuple(addr)
+        book = {m.packed: a for m, a in self.addresses.items()}
+        for conn in self.conns:
+            conn.send_bytes(b"P" + pickle.dumps({"op": "book", "book": book}))
+
+    async def stop_workers(self) -> None:
+        """Tell every worker to stop, collect its stats, join it (terminate if it hangs)."""
+        loop = asyncio.get_running_loop()
+        for i, conn in enumerate(self.conns):
+            self._stats_waits[i] = loop.create_future()
+            with contextlib.suppress(BrokenPipeError, OSError):
+                conn.send_bytes(b"P" + pickle.dumps({"op": "stop", "reason": "done"}))
+        for i in range(len(self.conns)):
+            with contextlib.suppress(asyncio.TimeoutError, RuntimeError):
+                self.worker_reports[i] = await asyncio.wait_for(
+                    self._stats_waits[i], STOP_TIMEOUT_S
+                )
+        for i, (p, conn) in enumerate(zip(self.procs, self.conns, strict=True)):
+            with contextlib.suppress(ValueError, OSError):
+                loop.remove_reader(conn.fileno())
+            try:
+                await loop.run_in_executor(None, p.wait, STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                p.terminate()
+                p.wait(5.0)
+            conn.close()
+            if i not in self.worker_reports:
+                self.worker_reports[i] = {"error": f"worker exited with {p.returncode}"}
+
+    def agent_address(self, m: pm.ModuleId) -> tuple[str, int]:
+        return self.addresses[m]
+
+    # ---------------------------------------------------------------- run
+    async def setup(self) -> None:
+        """Field tables, coordinator, workers (agents), then the world loop."""
+        loop = asyncio.get_running_loop()
+        self._wall0 = time.perf_counter()
+        cpu0 = time.process_time()
+        self.port.prepare()
+        self._wall_prep = time.perf_counter() - self._wall0
+        await self.start_coordinator()
+        self.start_tools()
+        self.server.refresh_fields(loop.time())  # the first truth, in each worker's spec
+        await self.start_workers()
+        self._cpu_run0 = time.process_time()
+        self._cpu_prep = self._cpu_run0 - cpu0
+        self.t_start = loop.time()
+        self._world_task = asyncio.create_task(self._world_loop())
+        self._probe_task = asyncio.create_task(self._lag_probe())
+
+    async def teardown(self) -> None:
+        self._probe_task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await self._probe_task
+        await self.stop_workers()
+        await super().teardown()
+
+    def stats(self) -> list[dict[str, Any]]:
+        out: list[dict[str, Any]] = []
+        for r in self.worker_reports.values():
+            out.extend(r.get("stats", []))
+        return [*out, self.coordinator.stats()]
+
+    async def run(self) -> dict[str, Any]:
+        res = await super().run()
+        res["datagrams"] = self.datagram_counts()  # the agents' final counters
+        res.update(self.worker_figures(res))
+        return res
+
+    def worker_figures(self, res: dict[str, Any]) -> dict[str, Any]:
+        """CPU per process, real-time slack and the rates the loops achieved."""
+        sim = float(res["sim_time_s"])
+        parent_cpu = float(res["run_cpu_s"])
+        workers = []
+        lags: list[float] = []
+        reads = nodes = 0
+        for i in sorted(self.worker_reports):
+            r = self.worker_reports[i]
+            lags.extend(r.get("lags", []))
+            reads += int(r.get("mag_reads", 0))
+            nodes += int(r.get("nodes", 0))
+            workers.append(
+                {
+                    "modules": len(self.layouts[i].node_ids) + len(self.layouts[i].strut_ids),
+                    "run_cpu_s": round(float(r.get("run_cpu_s", float("nan"))), 3),
+                    "snapshots": r.get("snapshots"),
+                    "loop_lag_ms_p50": _pct(r.get("lags", []), 50),
+                    "loop_lag_ms_p99": _pct(r.get("lags", []), 99),
+                    "loop_lag_ms_max": _pct(r.get("lags", []), 100),
+                    **({"error": r["error"]} if "error" in r else {}),
+                }
+            )
+        cpus = [parent_cpu] + [w["run_cpu_s"] for w in workers]
+        total = float(sum(cpus))
+        cores = os.cpu_count() or 1
+        mods = int(res["modules"])
+        # capacity: how many simulated seconds per wall second these processes could run on
+        # this machine's cores (each process on at most one core), from their CPU time
+        rtf = min(sim / max(cpus), cores * sim / total) if total > 0 and sim > 0 else None
+        expect_reads = nodes * sim * 20.0
+        return {
+            "workers": {
+                "n": len(workers),
+                "clock": "real time (CLOCK_MONOTONIC shared by all processes)",
+                "parent_run_cpu_s": round(parent_cpu, 3),
+                "world_step_wall_s": round(self._step_wall, 3),
+                "world_steps_expected": round(sim / self.opts.world_dt),
+                "field_evaluations": self.server.field_evaluations,
+                "parent_loop_lag_ms_p50": _pct(self._lags, 50),
+                "parent_loop_lag_ms_p99": _pct(self._lags, 99),
+                "processes": workers,
+                "agent_loop_lag_ms_p99": _pct(lags, 99),
+                "mag_reads_fraction": round(reads / expect_reads, 3) if expect_reads else None,
+            },
+            "total_cpu_s": round(total, 3),
+            "cpu_s_per_module_per_sim_s": round(total / mods / sim, 4) if sim > 0 else None,
+            "realtime_factor": None if rtf is None else round(rtf, 3),
+            "cores": cores,
+        }
+
+
+def run_worker_swarm(opts: SwarmOptions) -> dict[str, Any]:
+    """Run one swarm with its agents in ``opts.workers`` processes (real time)."""
+    return asyncio.run(WorkerSwarm(opts).run())
