@@ -20,18 +20,11 @@ from typing import Any
 
 from freesn_agent.errors import ConfigError
 
-from .status_cli import default_bind
+from .status_cli import add_client_arguments, default_bind
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--coordinator", default="127.0.0.1:7600", help="host:port")
-    p.add_argument("--key", required=True, help="swarm key file")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer")
-    p.add_argument(
-        "--bind",
-        default=None,
-        help="local address to bind (default: the one that routes to the coordinator)",
-    )
+    add_client_arguments(p)
     p.add_argument("--json", action="store_true")
     p.add_argument("name", nargs="?", help="the behaviour to start")
     g = p.add_mutually_exclusive_group()

@@ -600,7 +600,7 @@ class CoordinatorCore:
         self._behave_seen = seen
         steps = len(run.behaviour.steps())
         what = f"step {run.sequencer.step + 1}/{steps}"
-        self._log(now, f"behaviour {seen[0]} {run.phase.name.lower()}: {what} {run.detail}".strip())
+        self._log(now, f"behaviour {seen[0]} {run.phase.name.lower()}: {run.detail or what}")
 
     def estimates(self) -> Any:
         from .fusion import ModuleEstimates

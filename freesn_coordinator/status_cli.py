@@ -42,15 +42,20 @@ from typing import Any
 from freesn_agent.errors import ConfigError
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
+def add_client_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of a client that talks to the coordinator (``freesn status``, ``behave``)."""
     p.add_argument("--coordinator", default="127.0.0.1:7600", help="host:port")
     p.add_argument("--key", required=True, help="swarm key file")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait")
+    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer")
     p.add_argument(
         "--bind",
         default=None,
         help="local address to bind (default: the one that routes to the coordinator)",
     )
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_client_arguments(p)
     p.add_argument("--json", action="store_true", help="print one JSON object per view")
     p.add_argument("--watch", action="store_true", help="refresh the view every --interval seconds")
     p.add_argument("--interval", type=float, default=1.0, help="--watch period, s (default 1)")

@@ -45,7 +45,7 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 
 EDGE = 0.197  # m, node centre to node centre along a strut (2 l_S, Table I geometry)
-WAYPOINTS = 6  # per arm motion
+WAYPOINTS = 3  # per arm motion (front lowering: hinge turns synchronised with the apex strut)
 RAISE_STAGES = 1  # hinge turns per rear-arm raise
 #: the fig18 scenario: node name -> (id, initial position)
 NODES = {

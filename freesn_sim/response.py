@@ -29,6 +29,7 @@ import os
 import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -224,18 +225,44 @@ def _cache_dir() -> Path | None:
     return Path(v) if v else None
 
 
-def _table_key(
-    variation: StrutVariation, side: Side, shell: ShellModel | None, spec: ModuleSpec, tg: TableGrid
+def _cache_key(
+    head: str,
+    variation: StrutVariation,
+    side: Side,
+    shell: ShellModel | None,
+    spec: ModuleSpec,
+    grid: Any,
 ) -> str:
+    """24 hex digits of SHA-256 over everything a cached table depends on: ``head`` (generator
+    version, code hash), the spec, the grid dataclass, the shell parameters, side, variation."""
     h = hashlib.sha256()
-    h.update(GENERATOR.encode())
+    h.update(head.encode())
     h.update(json.dumps(asdict(spec), sort_keys=True, default=str).encode())
-    h.update(json.dumps(asdict(tg), sort_keys=True).encode())
+    h.update(json.dumps(asdict(grid), sort_keys=True).encode())
     h.update(json.dumps(None if shell is None else asdict(shell.params), sort_keys=True).encode())
     h.update(np.int64(int(side)).tobytes())
     for a in (variation.remanence_scale, variation.offset, variation.height_offset):
         h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
     return h.hexdigest()[:24]
+
+
+def _table_key(
+    variation: StrutVariation, side: Side, shell: ShellModel | None, spec: ModuleSpec, tg: TableGrid
+) -> str:
+    return _cache_key(GENERATOR, variation, side, shell, spec, tg)
+
+
+def _save_atomic(path: Path, write: Any) -> None:
+    """``write(fh)`` into ``path`` through a temporary file and a rename (concurrent readers
+    never see half a file); a cache that cannot be written is only slower."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except OSError:
+        pass
 
 
 def response_table(
@@ -263,14 +290,8 @@ def response_table(
     if table is None:
         table = ResponseTable.build(variation, side, shell, spec, tg)
         if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                with open(tmp, "wb") as fh:
-                    np.save(fh, table.values)
-                os.replace(tmp, path)
-            except OSError:
-                pass
+            values = table.values
+            _save_atomic(path, lambda fh: np.save(fh, values))
     _MEM_CACHE[key] = table
     return table
 
@@ -553,16 +574,8 @@ def connector_key(
     the physics modules, spec, grid, shell parameters, side, the strut's variation, whether the
     patch response is in it)."""
     mg = mgrid or MotionGrid()
-    h = hashlib.sha256()
-    h.update(f"{MOTION_GENERATOR} patch={patch_response}".encode())
-    h.update(_source_hash().encode())
-    h.update(json.dumps(asdict(spec), sort_keys=True, default=str).encode())
-    h.update(json.dumps(asdict(mg), sort_keys=True).encode())
-    h.update(json.dumps(None if shell is None else asdict(shell.params), sort_keys=True).encode())
-    h.update(np.int64(int(side)).tobytes())
-    for a in (variation.remanence_scale, variation.offset, variation.height_offset):
-        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
-    return h.hexdigest()[:24]
+    head = f"{MOTION_GENERATOR} patch={patch_response}" + _source_hash()
+    return _cache_key(head, variation, side, shell, spec, mg)
 
 
 def connector_response(
@@ -591,12 +604,9 @@ def connector_response(
     if resp is None:
         resp = ConnectorResponse.build(variation, side, shell, spec, mg, patch_response)
         if path is not None:
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, field=resp.field, load=resp.load, inter=resp.inter, proj=resp.proj)
-                os.replace(tmp, path)
-            except OSError:
-                pass
+            r = resp
+            _save_atomic(
+                path,
+                lambda fh: np.savez(fh, field=r.field, load=r.load, inter=r.inter, proj=r.proj),
+            )
     return resp

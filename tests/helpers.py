@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 
@@ -9,3 +11,19 @@ def random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` uniformly distributed unit vectors ``(n, 3)``."""
     v = rng.standard_normal((n, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+class TruthLocalizer:
+    """A stand-in for a node's localizer in fake-swarm tests that are not about the localizer:
+    the world's true connector directions on ``node`` (use as ``localizer_factory``)."""
+
+    def __init__(self, swarm: Any, node: int) -> None:
+        self.w = swarm.world
+        self.node = node
+
+    def locate(self, readings: Any, dead: Any) -> Any:
+        from freesn_agent.localizer.postprocess import Detections
+
+        p = np.array([self.w.p_n(s, side) for s, side in self.w.connectors_on(self.node)])
+        p = p.reshape(-1, 3)
+        return Detections(p, np.ones(len(p)), np.zeros(len(p), dtype=np.int64))

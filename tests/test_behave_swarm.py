@@ -12,30 +12,18 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import numpy as np
 import pytest
 
 from freesn_agent.ids import Side
-from freesn_agent.localizer.postprocess import Detections
 from freesn_coordinator.behave_cli import fetch_behaviours, send_behave
 from freesn_coordinator.library import parse_behaviour
 from freesn_sim.swarm import Swarm, SwarmOptions, run_on_loop
 from protocol import messages as pm
+from tests.helpers import TruthLocalizer
 
 pytestmark = pytest.mark.slow  # fake swarm on loopback: an integration run
 
 P = pm.BehaviourPhase
-
-
-class TruthLocalizer:
-    def __init__(self, swarm: Swarm, node: int) -> None:
-        self.w = swarm.world
-        self.node = node
-
-    def locate(self, readings: Any, dead: Any) -> Detections:
-        p = np.array([self.w.p_n(s, side) for s, side in self.w.connectors_on(self.node)])
-        p = p.reshape(-1, 3)
-        return Detections(p, np.ones(len(p)), np.zeros(len(p), dtype=np.int64))
 
 
 #: a wheel drive + magnet, a wait, the magnet back (heights well inside the holding range).  A

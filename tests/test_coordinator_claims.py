@@ -85,9 +85,7 @@ def test_phantom_strut_from_a_garbage_frame_is_refused_and_cleared() -> None:
     core.drain()
     run(core, hold - 0.5, hold + 1.0, feed)
     assert (128, Side.LOWER) not in core.edges
-    assert [(r[1], r[2], r[3], r[5]) for r in core.refused] == [
-        (1, 7, 128, "strut not registered")
-    ]
+    assert [(r[1], r[2], r[3], r[5]) for r in core.refused] == [(1, 7, 128, "strut not registered")]
     clears = [m for d, m in sent(core, pm.AssignTrack) if d == NODE1 and m.strut_id is None]
     assert clears and clears[0].track_id == 7
 
@@ -199,9 +197,7 @@ def test_one_bad_edge_does_not_freeze_the_estimate() -> None:
     core._connect(0.0, 6, Side.LOWER, 2, 4, pm.EdgeSource.SEARCH)
     core.on_message(0.1, NODE1, node_report(0.1, track(3, 5, Side.LOWER, pm.IdSource.ASSIGNED)))
     p6 = (0.0, math.sin(0.5), math.cos(0.5))
-    core.on_message(
-        0.1, NODE2, node_report(0.1, track(4, 6, Side.LOWER, pm.IdSource.ASSIGNED, p6))
-    )
+    core.on_message(0.1, NODE2, node_report(0.1, track(4, 6, Side.LOWER, pm.IdSource.ASSIGNED, p6)))
     core.on_message(0.1, s5, strut_report(0.1, (NODE1, None)))
     bad = strut_report(0.1, (NODE2, None))
     core.on_message(0.1, s6, dataclasses.replace(bad, ref_node=None))

@@ -57,7 +57,7 @@ def test_fig18_opens_and_lowers_the_front_arm_onto_the_table() -> None:
     front triangle turns about the hinge until the apex node rests where the mirror image of the
     rear node is; the joints stay within 0.5 mm."""
     pytest.importorskip("mujoco")
-    rep = demos.run_demo("fig18", seed=0, max_steps=8)
+    rep = demos.run_demo("fig18", seed=0, max_steps=2 + rolling.WAYPOINTS)
     assert rep.outcome == "done", rep.reason
     assert rep.steps[0].events == ["detach 4 upper 4"]
     assert rep.unintended == []

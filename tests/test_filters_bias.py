@@ -58,3 +58,12 @@ def test_rejects_bad_samples_and_parameters() -> None:
         pass
     else:
         raise AssertionError("tau=0 accepted")
+
+
+def test_a_bias_above_the_rest_threshold_is_still_found(rng: np.random.Generator) -> None:
+    """|b| = 2.6°/s (beyond gyro_max, within gyro_max_first): the first rest finds it."""
+    bias = np.array([1.5, -1.5, 1.5]) * DEG
+    est = RestGyroBias()
+    for _ in range(300):
+        est.update(0.01, bias + 0.03 * DEG * rng.standard_normal(3), G)
+    assert est.settled and np.linalg.norm(np.asarray(est.bias) - bias) < 0.05 * DEG

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import pytest
 
 from freesn_agent.errors import ConfigError
@@ -53,7 +55,7 @@ def test_match_fig9_maps_every_module_and_direction() -> None:
         sid, flipped = m.struts[s.name]
         lo, up = t.endpoints(sid)
         want = (s.lower, s.upper) if not flipped else (s.upper, s.lower)
-        if s.upper is not None:
+        if want[0] is not None and want[1] is not None:
             assert (lo, up) == (m.nodes[want[0]], m.nodes[want[1]])
 
 
@@ -143,7 +145,7 @@ BASE = {
         ),
     ],
 )
-def test_bad_behaviour_names_the_field(patch: dict, message: str) -> None:
+def test_bad_behaviour_names_the_field(patch: dict[str, Any], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         parse_behaviour({**BASE, **patch})
 

@@ -125,6 +125,12 @@ def test_nms_keeps_arrays_exactly_min_angle_apart(rng: np.random.Generator) -> N
     assert list(keep) == [1, 0]
     keep = nms(np.stack([p, q]), np.array([0.95, 0.99]), min_angle=math.radians(60))
     assert list(keep) == [1]
+    # two arrays at the smallest separation (55°) whose estimates came out 2° too close: the
+    # default NMS (45°, postprocess docstring) keeps both; the paper's 55° would drop one
+    ang = math.radians(53.0)
+    q = p * math.cos(ang) + np.cross(axis, p) * math.sin(ang)
+    assert len(nms(np.stack([p, q]), np.array([0.95, 0.99]))) == 2
+    assert len(nms(np.stack([p, q]), np.array([0.95, 0.99]), math.radians(55.0))) == 1
 
 
 def test_empty_output_gives_no_detections() -> None:

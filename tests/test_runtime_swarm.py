@@ -12,26 +12,14 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import pytest
 
 from freesn_agent.ids import Side
-from freesn_agent.localizer.postprocess import Detections
 from freesn_sim.swarm import NodePort, StrutPort, Swarm, SwarmOptions, run_on_loop
 from protocol import messages as pm
+from tests.helpers import TruthLocalizer
 
 pytestmark = pytest.mark.slow  # fake swarms on loopback: integration runs
-
-
-class TruthLocalizer:
-    def __init__(self, swarm: Swarm, node: int) -> None:
-        self.w = swarm.world
-        self.node = node
-
-    def locate(self, readings: Any, dead: Any) -> Detections:
-        p = np.array([self.w.p_n(s, side) for s, side in self.w.connectors_on(self.node)])
-        p = p.reshape(-1, 3)
-        return Detections(p, np.ones(len(p)), np.zeros(len(p), dtype=np.int64))
 
 
 def _swarm(**kw: Any) -> Swarm:

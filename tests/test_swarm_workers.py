@@ -99,6 +99,37 @@ def test_commands_reach_the_world_and_fields_follow_the_read_schedule(triangle: 
     assert srv.due_nodes(0.08) == []  # once per read
 
 
+def test_field_memo_follows_the_world_state(triangle: Swarm) -> None:
+    """The memo's state key changes whenever a connector moves (wheels turn, a magnet lifts):
+    memoised fields equal fresh evaluations, and a still world costs no evaluation."""
+    from freesn_sim.swarm.fields import FieldTables
+
+    w = triangle.world
+    memo = triangle.port.fields
+    fresh = FieldTables(w, l_max=memo.l_max, cache_dir=memo.model.cache_dir, memo=False)
+    fresh.model = memo.model  # the same tables
+    s0 = w.strut_ids[0]
+    e0 = memo.evaluations
+    for k in range(8):
+        w.set_wheel_speeds(s0, Side.LOWER, 0.4 * (k % 2), 0.4)
+        w.set_magnet_height(s0, Side.UPPER, 0.6e-3 + 0.35e-3 * (k % 3 == 0))
+        w.step(0.02)
+        got = memo.field_many(list(w.node_ids))
+        for n in w.node_ids:
+            assert np.array_equal(got[n], fresh.field_n(n))
+    assert memo.evaluations - e0 >= 8  # the moving connector's node(s) were re-evaluated
+    for s in w.strut_ids:  # everything stops where it is
+        for side in Side:
+            w.set_wheel_speeds(s, side, 0.0, 0.0)
+            w.set_magnet_height(s, side, w.magnet_height(s, side))
+    w.step(0.02)
+    memo.field_many(list(w.node_ids))
+    before = memo.evaluations
+    w.step(0.02)
+    memo.field_many(list(w.node_ids))
+    assert memo.evaluations == before
+
+
 def test_assign_spreads_nodes_and_struts() -> None:
     lays = assign([1, 2, 3, 4], [1, 2, 3, 4, 5, 6, 7], 2)
     assert [lay.node_ids for lay in lays] == [[1, 3], [2, 4]]

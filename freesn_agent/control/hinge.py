@@ -17,7 +17,8 @@ and their wheel speeds from Eq. 26 give the rigid turn, and ``u`` is constant in
 :class:`HingeTurn` runs one such turn as timed wheel bursts — what a ``WheelDrive`` command is
 (``protocol`` SPEC §5) — so it can run on a strut or remotely in the coordinator:
 
-1. **align**: steer in place until ``x_V = ±n``, ``n = (z_V × u)/|z_V × u|`` (the nearer sign);
+1. **align** (when ``|u · x_V|`` exceeds the sine of the heading tolerance): steer in place until
+   ``x_V = ±n``, ``n = (z_V × u)/|z_V × u|`` (the nearer sign);
    the strut spins about its own axis, so a strut attached on both sides steers both vehicles
    (the other side by ``−ω_s``: its ``z_V`` is ``−z_S``) and neither node moves;
 2. **turn**: the rigid turn by the remaining signed angle ``α`` about ``u`` (from ``z_V`` to the
@@ -60,7 +61,7 @@ class HingeGains:
     rate: float = 0.10  # ω about the hinge (5.7°/s)
     steer_rate: float = 0.30  # ω_s while aligning
     tol: float = math.radians(0.5)  # remaining hinge angle that counts as reached
-    heading_tol: float = math.radians(1.0)  # |x_V · u| allowed, as an angle
+    heading_tol: float = math.radians(1.0)  # |x_V · u| allowed, as an angle (asin)
     #: after one alignment burst a heading error up to this turns anyway (an estimated q_h_s
     #: does not settle within heading_tol; the grip takes the small x_V share of the turn)
     heading_tol_aligned: float = math.radians(4.0)
@@ -195,7 +196,9 @@ class HingeTurn:
             return []
         self.rounds += 1
         tol_e = g.heading_tol_aligned if self._aligned else g.heading_tol
-        if abs(e) > tol_e:  # 1. align: spin the strut about its own axis
+        # what matters is the turn's share about x_V, u·x_V (≤ sin of the strut–hinge angle:
+        # a strut along the hinge turns by steering whatever its heading)
+        if abs(body[0]) > math.sin(tol_e):  # 1. align: spin the strut about its own axis
             self._aligned = True
             self.phase = HingePhase.ALIGN
             ws = math.copysign(g.steer_rate, e)

@@ -9,10 +9,12 @@ then reads bias + noise (Earth's rate, 0.004°/s, is below the noise).
 
 "At rest" is decided from the module's own data, every sample: the accelerometer within
 ``accel_tol`` of its recent mean (no translation or tilting), the bias-corrected gyro below
-``gyro_max`` (no rotation about the vertical either), and the caller's ``still`` (a strut: its
-wheels neither commanded nor turning) — for at least ``rest_s``.  Then the estimate follows the
-gyro with time constant ``min(tau, time at rest)`` (a running mean at first, an exponential
-average later), so the first rest period converges at once and a slow bias walk is followed.
+``gyro_max`` (no rotation about the vertical either; ``gyro_max_first`` until the first
+``rest_s`` were averaged, since the bias itself can exceed ``gyro_max``), and the caller's
+``still`` (a strut: its wheels neither commanded nor turning) — for at least ``rest_s``.
+Then the estimate follows the gyro with time constant ``min(tau, time at rest)`` (a running mean
+at first, an exponential average later), so the first rest period converges at once and a slow
+bias walk is followed.
 """
 
 from __future__ import annotations
@@ -28,7 +30,9 @@ class RestGyroBias:
     """Gyro bias (rad/s, module frame) from the periods at rest; :meth:`update` per IMU sample.
 
     ``tau`` (s): averaging time constant once settled; ``rest_s`` (s): rest needed before
-    averaging; ``gyro_max`` (rad/s): largest corrected rate counted as rest (3σ of the bias);
+    averaging; ``gyro_max`` (rad/s): largest corrected rate counted as rest once settled;
+    ``gyro_max_first`` (rad/s): the same before (the raw rate is the bias: 1σ 0.5°/s per axis on
+    the MPU6050 after power-on calibration, so |b| > 1.5°/s happens to a few % of modules);
     ``accel_tol`` (m/s²): largest deviation of the accelerometer from its 0.5 s mean.
     """
 
@@ -39,6 +43,7 @@ class RestGyroBias:
         "accel_tol",
         "bias",
         "gyro_max",
+        "gyro_max_first",
         "rest_s",
         "samples",
         "tau",
@@ -50,10 +55,12 @@ class RestGyroBias:
         rest_s: float = 1.0,
         gyro_max: float = 1.5 * DEG,
         accel_tol: float = 0.1,
+        gyro_max_first: float = 5.0 * DEG,
     ) -> None:
         if not (tau > 0.0 and rest_s >= 0.0 and gyro_max > 0.0 and accel_tol > 0.0):
             raise ValueError("tau, gyro_max and accel_tol must be > 0 and rest_s ≥ 0")
         self.tau, self.rest_s, self.gyro_max, self.accel_tol = tau, rest_s, gyro_max, accel_tol
+        self.gyro_max_first = max(gyro_max_first, gyro_max)
         self.bias = (0.0, 0.0, 0.0)
         self._acc: tuple[float, float, float] | None = None
         self._rest = 0.0  # s at rest so far (this period)
@@ -83,7 +90,8 @@ class RestGyroBias:
         bx, by, bz = self.bias
         rx, ry, rz = gx - bx, gy - by, gz - bz
         steady = (ax - mx) ** 2 + (ay - my) ** 2 + (az - mz) ** 2 <= self.accel_tol**2
-        slow = rx * rx + ry * ry + rz * rz <= self.gyro_max**2
+        lim = self.gyro_max if self.settled else self.gyro_max_first
+        slow = rx * rx + ry * ry + rz * rz <= lim * lim
         if not (still and steady and slow):
             self._rest = 0.0
             return self.bias

@@ -25,6 +25,9 @@ Modules, one job each:
 :mod:`.copies`   disjoint copies of a scenario for scaling runs (:class:`MultiWorld`)
 :mod:`.launcher` :class:`Swarm`: world, coordinator and agents wired and run; :func:`run_swarm`
 :mod:`.metrics`  the figures of a run: identification, pose errors, datagram counts, results
+:mod:`.chips`    one module's sensor chips (MLX90393 array, MPU6050, wheel encoders), truth in
+:mod:`.workers`  ``--workers N``: agents in N processes (:mod:`.workerproc`), the world served
+                 to them per step by :mod:`.worldserver`; real time
 =============== ==================================================================================
 """
 

@@ -44,6 +44,7 @@ class MultiWorld:
         "p_n",
         "heading",
         "variation",
+        "r_n_v",
     )
 
     def __init__(self, worlds: list[Any]) -> None:

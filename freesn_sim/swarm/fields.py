@@ -11,14 +11,16 @@ loads every connector's tables before the swarm starts.  Tables are cached on di
 (``cache_dir``, else ``FREESN_SIM_CACHE``), keyed by everything that fixes them
 (:func:`freesn_sim.response.connector_key`).
 
-Static fast path: a node's field is memoised on the exact inputs of the model (the node's world
-rotation and, per array, p_n, heading, magnet height and connector), so a node whose connectors
-did not move since the last read costs a comparison instead of an evaluation (measured in
-``bench/bench_field.py``) and returns the same values.
+Static fast path: a node's field is memoised on the world state the model's inputs are built
+from (the node's world rotation and, per attached connector, strut, side, magnet height and
+R_N_V: :meth:`FieldTables._state_key`, read without building the array poses), so a node whose
+connectors did not move since the last read costs a comparison instead of an evaluation
+(measured in ``bench/bench_field.py``) and returns the same values.
 """
 
 from __future__ import annotations
 
+import struct
 import time
 from pathlib import Path
 from typing import Any
@@ -78,25 +80,35 @@ class FieldTables:
         )
         self.seconds += time.perf_counter() - t0
 
-    @staticmethod
-    def _key(arrays: list[Any], R_w_n: F64) -> bytes:
-        parts = [np.ascontiguousarray(R_w_n, dtype=np.float64).tobytes()]
-        for a in arrays:
-            v = a.variation
-            for x in (a.p_n, (a.heading, a.magnet_height, int(a.side)), v.remanence_scale,
-                      v.offset, v.height_offset):  # fmt: skip
-                parts.append(np.ascontiguousarray(x, dtype=np.float64).tobytes())
+    def _state_key(self, node: int) -> bytes:
+        """The world state the node's field depends on, read straight from the world: its
+        rotation and, per attached connector, the strut and side, magnet height and R_N_V
+        (p_n and heading; a strut's variation never changes) — what :meth:`World.arrays`
+        builds the array poses from, at a fraction of its cost."""
+        w = self.world
+        parts = [np.ascontiguousarray(w.r_w_n(node), dtype=np.float64).tobytes()]
+        for sid, side in w.connectors_on(node):
+            parts.append(struct.pack("<2id", sid, int(side), float(w.magnet_height(sid, side))))
+            # R_N_V: p_n is its z column, the heading a function of its x and z columns
+            parts.append(np.ascontiguousarray(w.r_n_v(sid, side), dtype=np.float64).tobytes())
         return b"".join(parts)
+
+    def _memo_hit(self, node: int) -> tuple[bytes, F64 | None]:
+        """(key, memoised field or None) for ``node``."""
+        if not self.memo:
+            return b"", None
+        key = self._state_key(node)
+        hit = self._memo.get(node)
+        return key, (hit[1].copy() if hit is not None and hit[0] == key else None)
 
     def field_n(self, node: int) -> F64:
         """True field (42, 3) T at node ``node``'s sensors, node frame."""
         w = self.world
+        key, got = self._memo_hit(node)
+        if got is not None:
+            return got
         arrays = w.arrays(node)
         R = w.r_w_n(node)
-        key = self._key(arrays, R) if self.memo else b""
-        hit = self._memo.get(node)
-        if hit is not None and hit[0] == key and self.memo:
-            return hit[1].copy()
         n0 = self.model.n_connectors
         t0 = time.perf_counter()
         b = self.model.field_at_sensors(arrays, R)
@@ -116,13 +128,11 @@ class FieldTables:
         out: dict[int, F64] = {}
         miss: list[tuple[int, Any, F64, bytes]] = []
         for n in nodes:
-            arrays, R = w.arrays(n), w.r_w_n(n)
-            key = self._key(arrays, R) if self.memo else b""
-            hit = self._memo.get(n)
-            if self.memo and hit is not None and hit[0] == key:
-                out[n] = hit[1].copy()
+            key, got = self._memo_hit(n)
+            if got is not None:
+                out[n] = got
             else:
-                miss.append((n, arrays, R, key))
+                miss.append((n, w.arrays(n), w.r_w_n(n), key))
         if not miss:
             return out
         n0 = self.model.n_connectors

@@ -5,8 +5,10 @@ in this one, every boundary a real one.
   :class:`freesn_agent.runtime.AgentRuntime` as in the single-process swarm, on its own
   127.0.0.1 UDP port; agents and coordinator talk signed UDP across processes.
 * **World** (this process): :class:`~.worldserver.WorldServer` steps it every ``world_dt`` and
-  sends each worker, over its own ``multiprocessing`` pipe, the truth of that worker's modules
-  only; the workers send back actuator commands.  The chips (sensor models) run next to their
+  sends each worker, over its own pipe (a Unix socket pair framed by
+  :class:`multiprocessing.connection.Connection`; the worker is a fresh interpreter,
+  ``python -m freesn_sim.swarm.workerproc FD``), the truth of that worker's modules only; the
+  workers send back actuator commands.  The chips (sensor models) run next to their
   agents, seeded by module id.
 * **Coordinator** (this process): :class:`freesn_coordinator.daemon.CoordinatorService`, as in
   the single-process swarm; identification, fusion and the figures are read from it.
@@ -222,9 +224,12 @@ class WorkerSwarm(Swarm):
         self._probe_task = asyncio.create_task(self._lag_probe())
 
     async def teardown(self) -> None:
-        self._probe_task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            await self._probe_task
+        """Stop the workers (a worker whose pipe closes stops by itself), then the rest."""
+        probe = getattr(self, "_probe_task", None)
+        if probe is not None:
+            probe.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await probe
         await self.stop_workers()
         await super().teardown()
 
@@ -267,10 +272,18 @@ class WorkerSwarm(Swarm):
         total = float(sum(cpus))
         cores = os.cpu_count() or 1
         mods = int(res["modules"])
-        # capacity: how many simulated seconds per wall second these processes could run on
-        # this machine's cores (each process on at most one core), from their CPU time
-        rtf = min(sim / max(cpus), cores * sim / total) if total > 0 and sim > 0 else None
         expect_reads = nodes * sim * 20.0
+        snaps = [int(w["snapshots"] or 0) for w in workers]
+        steps = sim / self.opts.world_dt
+        # real time kept: the fraction of the nominal rates the run achieved (world snapshots
+        # served to every worker, the nodes' 20 Hz magnetometer reads); 1.0 = kept up
+        kept = min(
+            [min(snaps) / steps if steps else 0.0] + ([reads / expect_reads] if nodes else [])
+        )
+        # CPU capacity: simulated seconds per wall second these processes could run on this
+        # machine's cores (each process on at most one core) — meaningful only when the run
+        # kept real time (an overloaded run skips work and its CPU time shrinks with it)
+        cap = min(sim / max(cpus), cores * sim / total) if total > 0 and sim > 0 else None
         return {
             "workers": {
                 "n": len(workers),
@@ -287,7 +300,8 @@ class WorkerSwarm(Swarm):
             },
             "total_cpu_s": round(total, 3),
             "cpu_s_per_module_per_sim_s": round(total / mods / sim, 4) if sim > 0 else None,
-            "realtime_factor": None if rtf is None else round(rtf, 3),
+            "realtime_factor": round(kept, 3),
+            "cpu_capacity_factor": None if cap is None or kept < 0.95 else round(cap, 3),
             "cores": cores,
         }
 
