@@ -124,7 +124,7 @@ class PhysicsParams:
     about the vehicle's x axis, a spring–damper up to the friction limit (*assumed*, numerical as
     the motor's: 50 N·m/rad — 0.04 rad of give at the 2 N·m limit —, 0.08 N·m·s/rad).
     ``capture_speed`` (m/s): how fast the magnets pull a captured connector's joint onto the node
-    centre (*assumed* 10 mm/s: the 3 mm capture distance closes in 0.3 s).
+    centre (*assumed* 10 mm/s: the 8 mm capture distance of the kinematic world closes in 0.8 s).
     ``lifter_stall_violation`` (m): a lifter lengthening an attached strut stalls when its joint
     is strained beyond this (the structure cannot follow: the lifter's force limit is not
     modelled, Table I gives only its speed).
