@@ -20,7 +20,7 @@ from typing import Any
 
 from freesn_agent.errors import ConfigError
 
-from .status_cli import add_client_arguments, default_bind
+from .status_cli import add_client_arguments, collect_snapshot, default_bind
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -78,25 +78,9 @@ async def fetch_behaviours(
     addr: tuple[str, int], key: Any, wait_s: float = 3.0, bind: Any = None
 ) -> list[Any]:
     """The ``BehaviourState`` records of one status snapshot."""
-    from protocol import messages as pm
-    from protocol.link import Received
-    from protocol.status import SnapshotCollector
-
-    ep, loop, coord = await _session(addr, key, bind)
-    col = SnapshotCollector()
+    ep, _loop, _coord = await _session(addr, key, bind)
     try:
-        ep.send(col.query(), addr, coord)
-        deadline = loop.time() + wait_s
-        while loop.time() < deadline and not col.done:
-            try:
-                ev = await asyncio.wait_for(ep.recv(), 0.25)
-            except TimeoutError:
-                ep.send(col.query(), addr, coord)
-                continue
-            if isinstance(ev, Received) and isinstance(ev.message, pm.StateSnapshot):
-                col.add(ev.message)
-                if not col.done and not col.awaiting:
-                    ep.send(col.query(), addr, coord)
+        col = await collect_snapshot(ep, addr, wait_s)
     finally:
         ep.close()
         await ep.wait_closed()

@@ -144,6 +144,32 @@ def _drops(counts: Any) -> dict[str, int]:
     return {k: int(v) for k, v in zip(DROP_REASONS, counts, strict=False) if v}
 
 
+async def collect_snapshot(ep: Any, addr: tuple[str, int], wait_s: float) -> Any:
+    """Ask the coordinator at ``addr`` for one status snapshot over endpoint ``ep`` (a CLIENT's)
+    and collect its chunks for at most ``wait_s`` s, asking again for what is missing; returns
+    the :class:`protocol.status.SnapshotCollector` (``done`` if complete)."""
+    from protocol import messages as pm
+    from protocol.link import Received
+    from protocol.status import SnapshotCollector
+
+    loop = asyncio.get_running_loop()
+    col = SnapshotCollector()
+    coord = pm.ModuleId.coordinator()
+    ep.send(col.query(), addr, coord)
+    deadline = loop.time() + wait_s
+    while loop.time() < deadline and not col.done:
+        try:
+            ev = await asyncio.wait_for(ep.recv(), 0.25)
+        except TimeoutError:
+            ep.send(col.query(), addr, coord)  # lost chunks or rate limited: ask again
+            continue
+        if isinstance(ev, Received) and isinstance(ev.message, pm.StateSnapshot):
+            col.add(ev.message)
+            if not col.done and not col.awaiting:
+                ep.send(col.query(), addr, coord)
+    return col
+
+
 async def query(
     addr: tuple[str, int],
     key: Any,
@@ -157,29 +183,15 @@ async def query(
     from protocol import messages as pm
     from protocol.aio import open_endpoint
     from protocol.errors import DROP_REASONS
-    from protocol.link import Link, Received
+    from protocol.link import Link
     from protocol.signing import wall_clock_epoch
-    from protocol.status import SnapshotCollector
 
     me = pm.ModuleId.client(client if client is not None else secrets.randbelow(pm.NUM_MAX + 1))
     loop = asyncio.get_running_loop()
     link = Link(me, key, wall_clock_epoch(), now=loop.time())
     ep = await open_endpoint(link, bind or default_bind(addr), clock=loop.time)
-    col = SnapshotCollector()
-    coord = pm.ModuleId.coordinator()
     try:
-        ep.send(col.query(), addr, coord)
-        deadline = loop.time() + wait_s
-        while loop.time() < deadline and not col.done:
-            try:
-                ev = await asyncio.wait_for(ep.recv(), 0.25)
-            except TimeoutError:
-                ep.send(col.query(), addr, coord)  # lost chunks or rate limited: ask again
-                continue
-            if isinstance(ev, Received) and isinstance(ev.message, pm.StateSnapshot):
-                col.add(ev.message)
-                if not col.done and not col.awaiting:
-                    ep.send(col.query(), addr, coord)
+        col = await collect_snapshot(ep, addr, wait_s)
         drops = dict(zip(DROP_REASONS, link.drops(), strict=False))
     finally:
         ep.close()

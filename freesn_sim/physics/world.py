@@ -228,21 +228,7 @@ class PhysicsWorld(WorldView):
         st, lay = self._state, self.layout
         side = Side(side)
         c = st.connector(strut_id, side)
-        st.row_n(node_id)
-        if c.node is not None:
-            raise ValueError(f"strut {strut_id} {side.name.lower()} is attached to node {c.node}")
-        if st.conn[(strut_id, side.other)].node == node_id:
-            raise ValueError(f"strut {strut_id}: both connectors on node {node_id}")
-        tol = st.attach_distance if tolerance is None else tolerance
-        g = self.gap(strut_id, side, node_id)
-        if g > tol:
-            raise ValueError(
-                f"strut {strut_id} {side.name.lower()} is {g * 1e3:.3f} mm from node {node_id} "
-                f"(tolerance {tol * 1e3:.3f} mm)"
-            )
-        reason = self._blocked(strut_id, node_id)
-        if reason:
-            raise ValueError(f"strut {strut_id} {side.name.lower()}: {reason}")
+        self.check_attach(strut_id, side, node_id, tolerance)
         ci = lay.conn_index[(strut_id, side)]
         rs, rn = st.row_s(strut_id), st.row_n(node_id)
         self.model.site_pos[lay.joint_site[ci]] = st.r[rs].T @ (st.p[rn] - st.p[rs])
@@ -250,22 +236,6 @@ class PhysicsWorld(WorldView):
         c.node = node_id
         self._compression[ci] = 0.0
         self._dirty = True
-
-    def _blocked(self, strut_id: int, node_id: int) -> str:
-        """Why strut ``strut_id`` cannot attach to node ``node_id`` here ('' if it can): a
-        connection point closer than ``spec.min_connector_angle`` to another on the node."""
-        st = self._state
-        rs, rn = st.row_s(strut_id), st.row_n(node_id)
-        d = st.r[rn].T @ (st.p[rs] - st.p[rn])
-        p_new = d / np.linalg.norm(d)
-        for sid, sd in self.connectors_on(node_id):
-            ang = float(quat.central_angle(p_new, self.p_n(sid, sd)))
-            if ang < self.spec.min_connector_angle - 1e-9:
-                return (
-                    f"would sit {math.degrees(ang):.1f}° from strut {sid} {sd.name.lower()} on "
-                    f"node {node_id} (minimum {math.degrees(self.spec.min_connector_angle):.1f}°)"
-                )
-        return ""
 
     def detach(self, strut_id: int, side: Side) -> None:
         """Detach connector ``(strut_id, side)`` (no-op if it is free): its joint switches off
@@ -501,7 +471,7 @@ class PhysicsWorld(WorldView):
                 gaps[self._node_ids == other] = np.inf
             j = int(np.argmin(gaps))
             nid = int(self._node_ids[j])
-            if gaps[j] > st.attach_distance or self._blocked(sid, nid):
+            if gaps[j] > st.attach_distance or self.crowding(sid, nid):
                 continue
             self.attach(sid, side, nid)
             events.append(f"attach {sid} {side.name.lower()} {nid}")

@@ -172,27 +172,7 @@ class World(WorldView):
         st.row_n(node_id)
         if not st.placed[rs]:
             raise ValueError(f"strut {strut_id} has no pose yet (place_strut first)")
-        if c.node is not None:
-            raise ValueError(f"strut {strut_id} {side.name.lower()} is attached to node {c.node}")
-        if st.conn[(strut_id, side.other)].node == node_id:
-            raise ValueError(f"strut {strut_id}: both connectors on node {node_id}")
-        tol = st.attach_distance if tolerance is None else tolerance
-        g = self.gap(strut_id, side, node_id)
-        if g > tol:
-            raise ValueError(
-                f"strut {strut_id} {side.name.lower()} is {g * 1e3:.3f} mm from node {node_id} "
-                f"(tolerance {tol * 1e3:.3f} mm)"
-            )
-        p_new = self._direction_to(strut_id, node_id)
-        for (sid, sd), other in st.conn.items():
-            if other.node == node_id:
-                ang = quat.central_angle(p_new, self.p_n(sid, sd))
-                if ang < self.spec.min_connector_angle - 1e-9:
-                    raise ValueError(
-                        f"strut {strut_id} {side.name.lower()} would sit {math.degrees(ang):.1f}° "
-                        f"from strut {sid} {sd.name.lower()} on node {node_id} (minimum "
-                        f"{math.degrees(self.spec.min_connector_angle):.1f}°)"
-                    )
+        self.check_attach(strut_id, side, node_id, tolerance)
         c.node = node_id
         st.topo = None
         if settle:

@@ -167,6 +167,49 @@ class WorldView:
         centre = st.p[rs] - side.z_sign * self.reach(strut_id, side) * z
         return float(np.linalg.norm(centre - st.p[rn]))
 
+    def crowding(self, strut_id: int, node_id: int) -> str:
+        """Why strut ``strut_id`` cannot attach to node ``node_id`` where it stands ('' if it
+        can): its connection point closer than ``spec.min_connector_angle`` to another one on
+        that node (Sec. II-C / III-B)."""
+        st = self._state
+        rs, rn = st.row_s(strut_id), st.row_n(node_id)
+        d = st.r[rn].T @ (st.p[rs] - st.p[rn])
+        p_new = d / np.linalg.norm(d)
+        for sid, sd in self.connectors_on(node_id):
+            ang = float(quat.central_angle(p_new, self.p_n(sid, sd)))
+            if ang < self.spec.min_connector_angle - 1e-9:
+                return (
+                    f"would sit {math.degrees(ang):.1f}° from strut {sid} {sd.name.lower()} on "
+                    f"node {node_id} (minimum {math.degrees(self.spec.min_connector_angle):.1f}°)"
+                )
+        return ""
+
+    def check_attach(
+        self, strut_id: int, side: Side, node_id: int, tolerance: float | None = None
+    ) -> None:
+        """Raise ``ValueError`` (naming why) unless connector ``(strut_id, side)`` can attach to
+        node ``node_id`` where it stands: free, the strut's other side not on that node, its
+        :meth:`gap` within ``tolerance`` (default ``attach_distance``), not :meth:`crowding`.
+        The one precondition of both worlds' ``attach``."""
+        st = self._state
+        side = Side(side)
+        c = st.connector(strut_id, side)
+        st.row_n(node_id)
+        if c.node is not None:
+            raise ValueError(f"strut {strut_id} {side.name.lower()} is attached to node {c.node}")
+        if st.conn[(strut_id, side.other)].node == node_id:
+            raise ValueError(f"strut {strut_id}: both connectors on node {node_id}")
+        tol = st.attach_distance if tolerance is None else tolerance
+        g = self.gap(strut_id, side, node_id)
+        if g > tol:
+            raise ValueError(
+                f"strut {strut_id} {side.name.lower()} is {g * 1e3:.3f} mm from node {node_id} "
+                f"(tolerance {tol * 1e3:.3f} mm)"
+            )
+        reason = self.crowding(strut_id, node_id)
+        if reason:
+            raise ValueError(f"strut {strut_id} {side.name.lower()}: {reason}")
+
     def q_n_v(self, strut_id: int, side: Side, node_id: int | None = None) -> F64:
         """``(4,)`` vehicle frame of connector ``(strut_id, side)`` in the frame of ``node_id``
         (default: the node it is attached to)."""
