@@ -12,6 +12,9 @@ reference machine is shared), so ``numpy_over_onnxruntime`` is a same-run ratio.
   started from the grid; ``stream``: a node's frame stream (each pose held for 20 frames, fresh
   noise), a detection starting from the previous frame's fit (``lm``: the first frames of a
   pose) or taking one chord step with its Jacobian (``chord``: steady state), as on a node;
+  ``cold_iid_with_search``: the cold frames again with the residual search after the refinement
+  (``freesn_agent.localizer.residual``: what ``refine = true`` runs on a node); ``twelve_arrays``:
+  cold frames of 12 arrays on a node, refinement without and with the search;
 * ``table_lm``: the physics baseline of the evaluation (no network), for scale.
 
 Budget (docs/ARCHITECTURE.md, issue 14): pipeline ≥ 1,000 frames/s on one core, p99 ≤ 2 ms; the
@@ -30,10 +33,16 @@ from freesn_agent.localizer.features import features
 from freesn_agent.localizer.model import Localizer
 from freesn_agent.localizer.options import DEFAULT_RESPONSE
 from freesn_agent.localizer.refine import Refiner, RefineSettings
+from freesn_agent.localizer.residual import ResidualSearch
 from freesn_agent.localizer.response_model import ResponseModel
 from freesn_lab.localizer import baselines as bl
 from freesn_lab.localizer.conditions import NOMINAL, case
-from freesn_lab.localizer.evaluate import EVAL_NODES, EVAL_STRUTS, EVAL_VARIATION_SEED
+from freesn_lab.localizer.evaluate import (
+    EVAL_NODES,
+    EVAL_STRUTS,
+    EVAL_VARIATION_SEED,
+    _icosahedral_positions,
+)
 
 
 def _cpu(fn: Any, args: list[Any]) -> np.ndarray:
@@ -53,11 +62,15 @@ def _stats(lat: np.ndarray) -> dict[str, float]:
     }
 
 
+def _dead(d: Any, i: int) -> np.ndarray:
+    return d.dead[i] if d.dead is not None else np.zeros(42, dtype=bool)
+
+
 def run() -> dict[str, Any]:
     multi = case(NOMINAL, 1, 400, 4242, EVAL_STRUTS, EVAL_VARIATION_SEED, EVAL_NODES)
     multi5 = case(NOMINAL, 5, 200, 4243, EVAL_STRUTS, EVAL_VARIATION_SEED, EVAL_NODES)
     frames = [
-        (d.readings[i].astype(np.float64), d.dead[i])
+        (d.readings[i].astype(np.float64), _dead(d, i))
         for d in (multi, multi5)
         for i in range(len(d))
     ]
@@ -102,6 +115,9 @@ def run() -> dict[str, Any]:
         net = _cpu(loc.locate, stream)
         loc.refiner = Refiner(model, replace(base, warm_deg=0.0))
         cold = _cpu(loc.locate, one)
+        loc.search = ResidualSearch(loc.refiner)
+        cold_s = _cpu(loc.locate, one)
+        loc.search = None
         warm_ref = Refiner(model, replace(base, warm_deg=3.0))
         loc.refiner = warm_ref
         kinds: dict[str, list[float]] = {}
@@ -115,6 +131,7 @@ def run() -> dict[str, Any]:
         out.setdefault("pipeline_refined", {})[name] = {
             "network_only_same_frames": _stats(net),
             "cold_iid_frames": _stats(cold),
+            "cold_iid_with_search": _stats(cold_s),
             "stream": {
                 **_stats(warm),
                 "chord_frames": len(kinds.get("chord", [])),
@@ -123,6 +140,25 @@ def run() -> dict[str, Any]:
             },
             "stream_over_network": round(float(warm.mean() / net.mean()), 3),
         }
+    # ---- 12 arrays on a node, cold frames: refinement without / with the residual search
+    with _icosahedral_positions():
+        d12 = case(
+            NOMINAL,
+            12,
+            60,
+            4244,
+            EVAL_STRUTS,
+            EVAL_VARIATION_SEED,
+            EVAL_NODES,
+            min_separation_deg=55.0,
+        )
+    f12 = [(d12.readings[i].astype(np.float64), _dead(d12, i)) for i in range(len(d12))]
+    loc = Localizer.load(threads=1, backend="onnxruntime")
+    loc.refiner = Refiner(model, replace(base, warm_deg=0.0))
+    r12 = _cpu(loc.locate, f12)
+    loc.search = ResidualSearch(loc.refiner)
+    s12 = _cpu(loc.locate, f12)
+    out["twelve_arrays"] = {"refined": _stats(r12), "refined_and_search": _stats(s12)}
     # ---- table-LM, for scale (one array)
     models = bl.Models(EVAL_VARIATION_SEED)
     ref = bl.hybrid_refiner(models.nominal)

@@ -33,6 +33,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--check", action="store_true", help="check everything start needs (key, state, devices)"
     )
+    from .transport_config import add_transport_arguments
+
+    add_transport_arguments(p)
 
 
 def device_findings(src: str, kind: str, dcfg: dict[str, Any]) -> tuple[list[str], list[str]]:
@@ -116,6 +119,11 @@ def run(args: argparse.Namespace) -> int:
     from .config import load_agent_config
 
     cfg = load_agent_config(args.config)
+    from dataclasses import replace
+
+    from .transport_config import with_arguments
+
+    cfg = replace(cfg, transport=with_arguments(cfg.transport, args))
     if args.check:
         return check(args, cfg)
     if cfg.key_file is None:
@@ -139,11 +147,12 @@ def run(args: argparse.Namespace) -> int:
         for k, v in cfg.devices.items()
     )
     logging.getLogger("freesn.agent").info(
-        "agent %s from %s: listen %s, coordinator %s, key %s, epoch %d; devices: %s",
+        "agent %s from %s: listen %s, coordinator %s, transport %s, key %s, epoch %d; devices: %s",
         cfg.me,
         args.config,
         ":".join(map(str, cfg.listen)),
         ":".join(map(str, cfg.coordinator)),
+        cfg.transport.describe(),
         key.fingerprint(),
         epoch,
         devs or "none",
@@ -164,5 +173,6 @@ def run(args: argparse.Namespace) -> int:
         # device's own message (a HalError has no strerror: it printed "None" here)
         if isinstance(exc, HalError) or exc.filename is not None or exc.strerror is None:
             raise ConfigError(f"{args.config}: cannot start: {exc}") from None
-        raise ConfigError(f"{args.config}: agent.listen {cfg.listen}: {exc.strerror}") from None
+        where = "transport" if cfg.transport.kind != "udp" else f"agent.listen {cfg.listen}"
+        raise ConfigError(f"{args.config}: {where}: {exc.strerror}") from None
     return 0

@@ -45,8 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--out",
         default=None,
-        help="offsets file (default: [localizer] calibration, else node-<id>.magcal.json in the "
-        "directory of agent.epoch_file, else next to the config)",
+        help="output file (node: [localizer] calibration, else node-<id>.magcal.json; imu: "
+        "agent.imu_calibration, else <kind>-<id>.imucal.json; both in the directory of "
+        "agent.epoch_file, else next to the config)",
     )
     p.add_argument(
         "--force", action="store_true", help="write even when a sensor's offset is implausible"

@@ -13,7 +13,12 @@ accelerometer bias ``b`` tilts it by ≈ ``b / (g sin θ)`` at a polar angle θ 
   unknowns by Gauss–Newton over the pose means (an axis-aligned ellipsoid fit).
 
 The file (JSON: ``gyro_bias``, ``accel_bias``, ``accel_scale``, residuals) is what the agent's
-IMU path subtracts; :class:`ImuCalibration` applies it.  The CLI reads the IMU through the
+IMU path subtracts; :class:`ImuCalibration` applies it.  It goes to ``--out``, else
+``agent.imu_calibration``, else ``<kind>-<id>.imucal.json`` in the state directory (that of
+``agent.epoch_file``) or next to the config, where the agent looks for it at start
+(:func:`load_imu_calibration`).  Re-run it after a crash or a strong shock (the MPU6050's zero-g
+offset shifts with board stress) and when the module's working temperature changes by more than
+about 20 K (zero-g drift ±0.35–1.5 mg/K on the datasheet).  The CLI reads the IMU through the
 configured HAL backend and asks the operator to turn the module between poses (``--yes`` skips
 the prompts: the ``sim`` backend, scripts).
 """
@@ -39,6 +44,9 @@ F64 = NDArray[np.float64]
 G0 = 9.80665  # m/s²
 #: a still MPU6050 gyro scatters ≈ 0.03 °/s per sample (0.005 °/s/√Hz, 44 Hz); 10× that = moved
 GYRO_STILL_STD = math.radians(0.3)
+#: tilt error (rad) of a calibrated MPU6050 between calibrations: ≈ 2 mg of zero-g drift (the
+#: datasheet's ±0.35-1.5 mg/K over a few K of working-temperature change)
+CALIBRATED_TILT_FLOOR = math.atan(0.002)
 #: the pose order of the command: the first, at rest on its base, also gives the gyro bias
 POSES = ("+z up", "-z up", "+x up", "-x up", "+y up", "-y up")
 
@@ -66,6 +74,12 @@ class ImuCalibration:
         )
         return out
 
+    def tilt(self) -> float:
+        """Tilt error (rad) left by this calibration: its fit residual over g, at least
+        :data:`CALIBRATED_TILT_FLOOR` (thermal drift between calibrations)."""
+        r = self.accel_residual if math.isfinite(self.accel_residual) else 0.0
+        return max(math.atan(r / G0), CALIBRATED_TILT_FLOOR)
+
     def save(self, path: str | Path) -> None:
         Path(path).write_text(json.dumps(asdict(self), indent=2) + "\n", encoding="utf-8")
 
@@ -83,6 +97,37 @@ class ImuCalibration:
             )
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ConfigError(f"{path}: not an IMU calibration file: {exc}") from None
+
+
+def imu_calibration_path(cfg: Any) -> tuple[Path | None, bool]:
+    """``(path, explicit)`` of module ``cfg``'s IMU calibration file: ``agent.imu_calibration``
+    (relative to the config file), else ``<kind>-<id>.imucal.json`` in the state directory (that
+    of ``agent.epoch_file``) or next to the config, as for the node's ``magcal`` file; path None
+    for a config built in code (the simulated swarm: no source file) with no state directory."""
+    src = Path(str(getattr(cfg, "source", "<config>")))
+    where = src.parent if src.is_file() else None
+    explicit = getattr(cfg, "imu_calibration", None)
+    if explicit:
+        p = Path(explicit).expanduser()
+        return (p if p.is_absolute() or where is None else where / p), True
+    name = f"{cfg.kind}-{cfg.module_id}.imucal.json"
+    if getattr(cfg, "epoch_file", None):
+        return Path(cfg.epoch_file).expanduser().parent / name, False
+    return (where / name if where is not None else None), False
+
+
+def load_imu_calibration(cfg: Any) -> ImuCalibration | None:
+    """The module's :class:`ImuCalibration`, or None when it has none (an explicitly configured
+    file that is missing is a ``ConfigError``)."""
+    path, explicit = imu_calibration_path(cfg)
+    if path is None or not path.is_file():
+        if explicit:
+            raise ConfigError(
+                f"{cfg.source}: agent.imu_calibration: {path} not found "
+                "(record one: freesn calibrate imu --config FILE)"
+            )
+        return None
+    return ImuCalibration.load(path)
 
 
 def gyro_bias_at_rest(gyro: ArrayLike, max_std: float = GYRO_STILL_STD) -> tuple[F64, float]:
@@ -196,11 +241,9 @@ def calibrate_imu(
         raise ConfigError(f"--samples must be >= 10, got {samples}")
     if not 0.0 < hz <= 1000.0:
         raise ConfigError(f"--imu-hz must lie in (0, 1000], got {hz}")
-    path = (
-        Path(out)
-        if out is not None
-        else Path(cfg.source).with_name(f"{cfg.kind}-{cfg.module_id}.imucal.json")
-    )
+    path = Path(out) if out is not None else imu_calibration_path(cfg)[0]
+    if path is None:
+        raise ConfigError(f"{cfg.source}: no place for the calibration file: give --out")
     ctx = hal_ctx or HalContext(cfg.module_id, cfg.kind)
     where = f"{cfg.source}: imu"
     try:

@@ -9,6 +9,7 @@ Example (``deploy/examples/node-1.toml``)::
     coordinator = "192.168.1.10:7600"
     key_file = "/etc/freesn/swarm.key"        # 0600, see `python -m protocol.signing`
     epoch_file = "/var/lib/freesn/node-1.epoch"
+    # imu_calibration = "..."         # default: node-1.imucal.json next to epoch_file, if any
 
     [agent.peers]                     # optional: module addresses ("strut:5" = "host:port")
 
@@ -26,6 +27,9 @@ Example (``deploy/examples/node-1.toml``)::
     [localizer]
     model = ""                        # "" = the shipped models/localizer.onnx
     threshold = 0.9
+
+    [transport]                       # optional: "udp" (default) or "zenoh", SPEC.md 1.1
+    kind = "udp"                      # (freesn_agent.transport_config; --transport, --router)
 
     [magnetometer]                    # node; see freesn_agent.hal.i2c for smbus2 keys
     backend = "smbus2"
@@ -48,6 +52,7 @@ from .errors import ConfigError
 from .identify import BitFrameFormat
 from .schema import Checker, read_toml
 from .spec import SPEC
+from .transport_config import TransportConfig, parse_transport
 
 
 def parse_addr(v: Any, where: str) -> tuple[str, int]:
@@ -102,6 +107,10 @@ class AgentConfig:
     localizer_threshold: float = 0.9
     devices: dict[str, dict[str, Any]] = field(default_factory=dict)
     source: str = "<config>"
+    #: what carries the datagrams ([transport], SPEC.md section 1.1)
+    transport: TransportConfig = field(default_factory=TransportConfig)
+    #: IMU calibration file (``freesn calibrate imu``); None: the default place, if present
+    imu_calibration: str | None = None
 
     @property
     def me(self) -> pm.ModuleId:
@@ -113,7 +122,16 @@ def load_agent_config(path: str | Path) -> AgentConfig:
 
 
 #: keys of each table of an agent config (device tables are open: their backend checks them)
-AGENT_KEYS = {"kind", "id", "listen", "coordinator", "key_file", "epoch_file", "peers"}
+AGENT_KEYS = {
+    "kind",
+    "id",
+    "listen",
+    "coordinator",
+    "key_file",
+    "epoch_file",
+    "peers",
+    "imu_calibration",
+}
 RATES_KEYS = {"localizer_hz", "filter_hz", "report_hz", "heartbeat_s"}
 IDENTIFY_KEYS = {"bit_rate", "id_bits", "swing_height", "rest_height", "lifter_speed"}
 LOCALIZER_KEYS = {"model", "threshold", "backend", "refine", "response", "calibration"}
@@ -124,7 +142,7 @@ def parse_agent_config(doc: dict[str, Any], src: str = "<config>") -> AgentConfi
     """Check a parsed agent TOML document (module docstring); ``ConfigError`` names the key."""
     v = Checker(src)
     device_tables = {d for ds in DEVICES.values() for d in ds}
-    v.table(doc, "", {"agent", "rates", "identify", "localizer", *device_tables})
+    v.table(doc, "", {"agent", "rates", "identify", "localizer", "transport", *device_tables})
     a = v.sub(doc, "agent", allowed=AGENT_KEYS, required={"kind", "id"})
     kind = v.string(a["kind"], "agent.kind", choices=("node", "strut"))
     mid = v.integer(a["id"], "agent.id", 0, pm.NUM_MAX)
@@ -135,6 +153,7 @@ def parse_agent_config(doc: dict[str, Any], src: str = "<config>") -> AgentConfi
     coord = parse_addr(a["coordinator"], f"{w}agent.coordinator")
     key_file = v.optional_string(a.get("key_file"), "agent.key_file")
     epoch_file = v.optional_string(a.get("epoch_file"), "agent.epoch_file")
+    imu_cal = v.optional_string(a.get("imu_calibration"), "agent.imu_calibration")
     peers = {
         parse_module(k, f"{w}agent.peers"): parse_addr(p, f"{w}agent.peers.{k}")
         for k, p in v.sub(a, "peers", "agent").items()
@@ -204,4 +223,6 @@ def parse_agent_config(doc: dict[str, Any], src: str = "<config>") -> AgentConfi
         thr,
         devices,
         src,
+        parse_transport(doc, src),
+        imu_cal,
     )

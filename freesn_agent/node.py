@@ -86,7 +86,9 @@ class NodeCore:
         self.node_id = node_id
         self.coordinator = coordinator or pm.ModuleId.coordinator()
         self.localizer = localizer
-        self.tracker = Tracker(vanish_after_s=1.0)  # tolerate short localizer dropouts
+        # tolerate short localizer dropouts; keep an array hidden next to another (closer than
+        # the localizer separates, 55° in Sec. III-B; trusses keep 60°) as occluded, identity kept
+        self.tracker = Tracker(vanish_after_s=1.0, occlusion_angle=math.radians(56.0))
         self.filter = NodeFilter()
         self.gyro_bias = RestGyroBias()  # estimated whenever the node is at rest
         self.fmt = fmt
@@ -162,6 +164,9 @@ class NodeCore:
             self.health.fault(pm.Fault.LOCALIZER, f"localizer: {exc}")
             return
         self._loc_n += 1
+        # no frame rotation for the tracker: a vehicle that does not drive holds its connector
+        # on the node's surface, so arrays move in N only by their own drive, also when the
+        # node turns with its struts (a tip, a raise)
         events = self.tracker.update(now, det)
         for ev in events:
             if ev.kind == "vanish":
@@ -177,11 +182,17 @@ class NodeCore:
             tr = live.get(tid)
             if tr is None:
                 continue
-            ts.p_n, ts.score = tr.p_n, tr.score
+            # an occluded track is reported with score 0: identity kept, no position of its own
+            ts.p_n, ts.score = tr.p_n, 0.0 if tr.occluded else tr.score
+            if tr.occluded:
+                continue
             if ts.decoder is None and ts.strut_id is None and self.decode_unknown:
                 ts.decoder = BitDecoder(self.fmt)
             if ts.decoder is not None:
                 self._feed(now, ts, mags)
+        identify = getattr(self.localizer, "identify", None)  # per-strut refinement tables
+        if identify is not None:
+            identify([(t.p_n, t.strut_id, t.side) for t in self.tracks.values()])
         self._report(now)
 
     def _reappear(self, now: float, track_id: int, p_n: F64, score: float) -> TrackState:

@@ -34,6 +34,7 @@ from protocol.faults import FaultConfig
 from protocol.link import Event, LinkConfig, PeerDown, PeerUp, Received
 from protocol.signing import SwarmKey
 
+from .calibrate_imu import ImuCalibration, load_imu_calibration
 from .config import AgentConfig
 from .device_log import DeviceWatch, RateLimited
 from .hal import HalContext, HalError, open_device
@@ -51,7 +52,8 @@ log = logging.getLogger("freesn.agent")
 
 class AgentRuntime(ServiceShell):
     """Runs one agent.  ``localizer`` (nodes) defaults to the shipped ONNX model;
-    ``hal_ctx.sim`` carries the simulated world for the ``sim`` backend."""
+    ``hal_ctx.sim`` carries the simulated world for the ``sim`` backend; ``imu_calibration``
+    defaults to the module's ``freesn calibrate imu`` file, if it has one."""
 
     def __init__(
         self,
@@ -64,6 +66,7 @@ class AgentRuntime(ServiceShell):
         faults: FaultConfig | None = None,
         notifier: Notifier | None = None,
         link_config: LinkConfig | None = None,
+        imu_calibration: ImuCalibration | None = None,
     ) -> None:
         super().__init__(
             str(cfg.me),
@@ -76,12 +79,17 @@ class AgentRuntime(ServiceShell):
             link_config=link_config,
         )
         self.cfg = cfg
+        if cfg.transport.kind != "udp":  # [transport] / --transport (SPEC.md section 1.1)
+            self.transport = cfg.transport.build()
         ctx = hal_ctx or HalContext(cfg.module_id, cfg.kind)
         ctx.kind = cfg.kind
         self.devices = {
             k: open_device(k, v, ctx, f"{cfg.source}: {k}") for k, v in cfg.devices.items()
         }
         self.core: NodeCore | StrutCore
+        #: gyro bias, accelerometer bias and scale (freesn calibrate imu), applied to every sample
+        #: (``imu_calibration`` given: the simulated swarm's factory calibration; else the file)
+        self.imu_calibration = imu_calibration or load_imu_calibration(cfg)
         self.mag_calibration: Any = None  # node: zero-field offsets (freesn calibrate node)
         self.mag_stuck: Any = None  # node: stuck-sensor detector on the magnetometer path
         if cfg.kind == "node":
@@ -103,6 +111,7 @@ class AgentRuntime(ServiceShell):
                 heartbeat_interval=cfg.heartbeat_s,
                 report_interval=1.0 / cfg.report_hz,
                 rest_height=cfg.rest_height,
+                accel_tilt=None if self.imu_calibration is None else self.imu_calibration.tilt(),
             )
         #: the configured coordinator address: the route whenever the coordinator is not alive
         self.coordinator_configured: Addr = cfg.coordinator
@@ -264,6 +273,13 @@ class AgentRuntime(ServiceShell):
             b = self.mag_stuck.apply(b)
         core.on_magnetometers(now, b)
 
+    def _imu_sample(self, s: Any) -> tuple[Any, Any]:
+        """``(accel m/s², gyro rad/s)`` of one IMU sample, calibrated when a file was loaded."""
+        cal = self.imu_calibration
+        if cal is None:
+            return s.accel, s.gyro
+        return cal.accel(s.accel), cal.gyro(s.gyro)
+
     def _node_imu_loop(self, now: float) -> None:
         core = self.core
         assert isinstance(core, NodeCore)
@@ -274,7 +290,7 @@ class AgentRuntime(ServiceShell):
             self._device("imu", now, exc)
             return
         self._device("imu", now, None)
-        core.on_imu(now, s.accel, s.gyro)
+        core.on_imu(now, *self._imu_sample(s))
 
     def _strut_sense_loop(self, now: float) -> None:
         core = self.core
@@ -294,7 +310,7 @@ class AgentRuntime(ServiceShell):
             self._device("imu", now, exc)
             return
         self._device("imu", now, None)
-        core.on_imu(now, s.accel, s.gyro)
+        core.on_imu(now, *self._imu_sample(s))
 
     def _strut_act_loop(self, now: float) -> None:
         core = self.core

@@ -32,7 +32,8 @@ from protocol import messages as pm
 from .control.arc import ArcController
 from .filters.bias import RestGyroBias
 from .filters.common import Status
-from .filters.strut import StrutFilter, z_meas_h
+from .filters.covariance import RAW_ACCEL_TILT, Sym6, strut_accuracy
+from .filters.strut import Correction, StrutFilter, z_meas_h
 from .filters.yaw import YawFilter, yaw_rate_input
 from .frames import tangent_basis
 from .health import CONTROL, ModuleHealth, may_control
@@ -61,6 +62,7 @@ class SideState:
     node_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
     p_n: tuple[float, float, float] | None = None
     p_t: float = -math.inf
+    seen_t: float = -math.inf  # last report listing this side's track (occluded or not)
     #: the lifter's height (m), modelled from the commands at the rated speed (Table I)
     height_est: float = 0.0
     #: nodes whose tracks this side's current bit frame answers
@@ -87,7 +89,10 @@ class StrutCore:
         repeats: int = 3,
         coordinator: pm.ModuleId | None = None,
         stale_after: float = 3.0,
+        accel_tilt: float | None = None,
     ) -> None:
+        """``accel_tilt`` (rad): the tilt error of calibrated accelerometers (``freesn calibrate
+        imu``; the runtime applies the file), or None for a raw MPU6050."""
         self.strut_id = strut_id
         self.me = pm.ModuleId.strut(strut_id)
         self.coordinator = coordinator or pm.ModuleId.coordinator()
@@ -105,7 +110,13 @@ class StrutCore:
         # frames per answer (a later broadcast starts a new one): the node accepts two matching
         # repetitions, so three let a decoder that starts within the first still decode
         self.repeats = repeats
-        self.filter = StrutFilter(spec=spec)
+        # raw accelerometers: the paper's correction (Eq. 12) — with a raw MPU6050 (±50-80 mg)
+        # on a strut that stands still, letting the localisation pull the tilt beats gravity
+        # alone; calibrated ones own the tilt and the localisation corrects only the heading
+        # (freesn_lab/filters/FILTERS.md, "Which correction")
+        self.accel_tilt = RAW_ACCEL_TILT if accel_tilt is None else float(accel_tilt)
+        correction = Correction.PAPER if accel_tilt is None else Correction.HEADING
+        self.filter = StrutFilter(spec=spec, correction=correction)
         self.gyro_bias = RestGyroBias()  # estimated whenever the strut is at rest
         self.yaw = YawFilter()
         self.arc = ArcController(spec=spec)
@@ -125,6 +136,7 @@ class StrutCore:
         self._t0 = 0.0
         self.q_h_s: tuple[float, float, float, float] | None = None
         self.yaw_diff: float | None = None
+        self.yaw_var: float | None = None  # the yaw filter's P with yaw_diff
         self.outbox: list[Out] = []
         self.answered: list[tuple[float, int, Side]] = []  # (t, request_id, side)
 
@@ -189,7 +201,7 @@ class StrutCore:
             u = yaw_rate_input(est.q_h_s, est.omega_go_s, est.omega_go_s)
             y = self.yaw.update(u, dt, zf if fresh else None, zc if fresh else None)
             if y.status is not Status.UNINITIALISED and math.isfinite(y.yaw_diff):
-                self.yaw_diff = y.yaw_diff
+                self.yaw_diff, self.yaw_var = y.yaw_diff, y.variance
 
     def reference_side(self) -> Side | None:
         if self.sides[Side.LOWER].node is not None:
@@ -231,7 +243,7 @@ class StrutCore:
                 continue
             if not self.can_hold(side):
                 self._release(now, side, f"magnets retracted to {st.height_est * 1e3:.1f} mm")
-            elif now - st.p_t > self.stale_after:
+            elif now - max(st.p_t, st.seen_t) > self.stale_after:
                 self._release(now, side, f"no report from {st.node} for {self.stale_after:g} s")
 
     # ------------------------------------------------------------------ identification
@@ -331,7 +343,9 @@ class StrutCore:
                     elif st.node != src:
                         continue  # a stale track of a node this side left
                     st.node_q, st.node_w = msg.q_h_n, msg.omega_n
-                    st.p_n, st.p_t = t.p_n, now
+                    st.seen_t = now
+                    if t.score > 0.0:  # score 0: occluded, no position of its own (node.py)
+                        st.p_n, st.p_t = t.p_n, now
             return None
         if isinstance(msg, pm.AttachSide):
             st = self.sides[msg.side]
@@ -447,6 +461,12 @@ class StrutCore:
             ref = self.reference_side()
             q = self.q_h_s or (1.0, 0.0, 0.0, 0.0)
             ws = self.wheel_rate.reshape(-1)
+            # the estimates' accuracy (StrutReport 1.1; all zero = not given)
+            cov: Sym6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            yaw_var: float | None = None
+            if self.q_h_s is not None and ref is not None:
+                yv = self.yaw_var if self.yaw_diff is not None else None
+                cov, yaw_var = strut_accuracy(q, self.accel_tilt, yv, self.filter.correction)
             self.outbox.append(
                 (
                     self.coordinator,
@@ -463,6 +483,8 @@ class StrutCore:
                         attached=(self.sides[Side.LOWER].node, self.sides[Side.UPPER].node),
                         wheel_speed=(float(ws[0]), float(ws[1]), float(ws[2]), float(ws[3])),
                         done=tuple(c for _, c in self.done[-8:]),
+                        q_h_s_cov=cov,
+                        yaw_var=yaw_var,
                     ),
                 )
             )

@@ -16,12 +16,13 @@ the registry.  It
    the *same* id, so the strut carries it out once.  A ``VehicleTarget`` / ``MagnetHeight`` task is
    done when the strut lists the command id in ``StrutReport.done``; a ``WheelDrive`` / ``wait``
    when its time passed; ``connect`` / ``disconnect`` when 𝔾 has (re-identified) / no longer has
-   the edge.  A ``hinge`` task is run from here: a :class:`~freesn_agent.control.hinge.HingeTurn`
-   on the strut's reported ``q_h_s`` (turned into the H frame of the hinge node by the reported
-   yaw difference when that is the strut's upper node, Sec. IV-B3) sends timed ``WheelDrive``
-   bursts — align the heading (both vehicles), turn about the hinge — until the reported
-   orientation is on target, and is done then.  Steps are synchronised by the sequencer (tasks
-   between ``sync`` barriers);
+   the edge.  ``hinge`` tasks are run from here: the step's hinge tasks as one
+   :class:`~freesn_agent.control.hinge.HingeGang` on the struts' reported ``q_h_s`` (turned into
+   the H frame of the hinge node by the reported yaw difference when that is the strut's upper
+   node, Sec. IV-B3) send timed ``WheelDrive`` bursts — align each heading (both vehicles), then
+   turn every member about its hinge at once, struts carrying the same node on the mean of
+   their remaining angles — until the reported orientations are on target, and are done then.
+   Steps are synchronised by the sequencer (tasks between ``sync`` barriers);
 4. **ends** it: ``DONE``; ``FAILED`` with ``"step k: why"`` (a command refused, a step timed out, a
    mapped module lost); ``CANCELLED`` on ``Behave STOP``.  On failure and cancel every alive strut
    of the mapping is sent ``StopAll``.
@@ -42,7 +43,7 @@ from typing import Any
 import networkx as nx
 
 from freesn_agent import quat
-from freesn_agent.control.hinge import HingeGains, HingeTurn
+from freesn_agent.control.hinge import HingeGains, HingeGang, HingeTurn
 from freesn_agent.ids import Side
 from protocol import messages as pm
 
@@ -68,13 +69,14 @@ class _Sent:
 
 
 @dataclass
-class _Hinge:
-    """A ``hinge`` task run from here (:class:`~freesn_agent.control.hinge.HingeTurn`) as timed
-    ``WheelDrive`` bursts, on the strut's reported orientation; ``busy_until``: the last burst's
-    end (s)."""
+class _Hinges:
+    """The ``hinge`` tasks of the running step, run from here as one
+    :class:`~freesn_agent.control.hinge.HingeGang` (timed ``WheelDrive`` bursts, on the struts'
+    reported orientations; started once every member has a report); ``busy_until``: the last
+    burst's end (s)."""
 
-    intent: CommandIntent
-    turn: HingeTurn | None = None
+    intents: list[CommandIntent]
+    gang: HingeGang | None = None
     busy_until: float = -math.inf
 
 
@@ -90,7 +92,7 @@ class _Run:
     sent: dict[int, _Sent] = field(default_factory=dict)  # command id -> command
     waits: dict[int, CommandIntent] = field(default_factory=dict)  # task -> topology change
     done_ids: set[int] = field(default_factory=set)  # command ids the struts carried out
-    hinges: dict[int, _Hinge] = field(default_factory=dict)  # task -> hinge turn in progress
+    hinges: _Hinges | None = None  # the step's hinge tasks in progress
     #: (behaviour-clock start, end) of each step so far (s, the coordinator's clock)
     step_times: list[tuple[float, float | None]] = field(default_factory=list)
 
@@ -295,14 +297,16 @@ class BehaviourRunner:
                 ):
                     del run.waits[task]
                     seq.task_done(task)
-            for task, h in list(run.hinges.items()):
+            if run.hinges is not None:
+                h = run.hinges
                 why = self._hinge(now, run, h, topology)
                 if why:
                     self._fail(now, why)
                     return
-                if h.turn is not None and h.turn.done and now >= h.busy_until:
-                    del run.hinges[task]
-                    seq.task_done(task)
+                if h.gang is not None and h.gang.done and now >= h.busy_until:
+                    run.hinges = None
+                    for it in h.intents:
+                        seq.task_done(it.task_index)
             step = seq.step
             intents = seq.poll(now)
             if seq.state == "failed":
@@ -316,10 +320,11 @@ class BehaviourRunner:
             if run.step_times:
                 run.step_times[-1] = (run.step_times[-1][0], now)
             run.step_times.append((now, None))
-            run.sent, run.waits, run.done_ids, run.hinges = {}, {}, set(), {}
+            run.sent, run.waits, run.done_ids, run.hinges = {}, {}, set(), None
             for it in intents:
                 if it.kind == "hinge":
-                    run.hinges[it.task_index] = _Hinge(it)
+                    run.hinges = run.hinges or _Hinges([])
+                    run.hinges.intents.append(it)
                 elif it.kind in _COMMAND_KINDS:
                     cmd = _command(self._next_id(), it)
                     dst = pm.ModuleId.strut(it.strut_id)
@@ -344,34 +349,44 @@ class BehaviourRunner:
         q = quat.mul(quat.conj(quat.yaw_quat(rep.yaw_diff)), rep.q_h_s)
         return tuple(float(x) for x in q)
 
-    def _hinge(self, now: float, run: _Run, h: _Hinge, topology: Topology) -> str:
-        """One look at a hinge task: start it, send its next bursts; a failure's reason."""
-        it = h.intent
-        if it.params.get("frame", "H") != "H":
-            return f"task {it.task_index}: a hinge in frame N is not supported by the runner"
-        node = None
-        if topology.has_strut(it.strut_id):
-            node = topology.attachment(it.strut_id, it.side)
-        if node is None:
-            return f"task {it.task_index}: strut {it.strut_id} {it.side.name} is on no node"
-        q = self._q_on(it.strut_id, node)
-        if q is None or now < h.busy_until:
+    def _hinge(self, now: float, run: _Run, h: _Hinges, topology: Topology) -> str:
+        """One look at the step's hinge tasks: start the gang, send its next bursts; a failure's
+        reason.  Members whose far side holds the same node turn one body (they share one
+        remaining angle, :class:`~freesn_agent.control.hinge.HingeGang`)."""
+        qs, bodies, others = [], [], []
+        for it in h.intents:
+            if it.params.get("frame", "H") != "H":
+                return f"task {it.task_index}: a hinge in frame N is not supported by the runner"
+            node = None
+            if topology.has_strut(it.strut_id):
+                node = topology.attachment(it.strut_id, it.side)
+            if node is None:
+                return f"task {it.task_index}: strut {it.strut_id} {it.side.name} is on no node"
+            far = topology.attachment(it.strut_id, it.side.other)
+            qs.append(self._q_on(it.strut_id, node))
+            bodies.append(far)
+            others.append(far is not None)
+        if any(q is None for q in qs) or now < h.busy_until:
             return ""
-        if h.turn is None:
-            other = topology.attachment(it.strut_id, it.side.other) is not None
-            gains = HingeGains(rate=float(it.params.get("rate", HingeGains.rate)))
-            h.turn = HingeTurn(
-                it.side, it.params["axis"], it.params.get("target"),
-                angle=it.params.get("angle"), other_attached=other, gains=gains,
-            )  # fmt: skip
-        for b in h.turn.poll(now, q):
+        if h.gang is None:
+            turns = []
+            for it, other in zip(h.intents, others, strict=True):
+                gains = HingeGains(rate=float(it.params.get("rate", HingeGains.rate)))
+                turns.append(HingeTurn(
+                    it.side, it.params["axis"], it.params.get("target"),
+                    angle=it.params.get("angle"), other_attached=other, gains=gains,
+                ))  # fmt: skip
+            h.gang = HingeGang(turns, bodies)
+        for k, b in h.gang.poll(now, [q for q in qs if q is not None]):
+            it = h.intents[k]
             cmd = pm.WheelDrive(self._next_id(), b.side, b.left, b.right, b.duration)
             dst = pm.ModuleId.strut(it.strut_id)
             run.sent[cmd.command_id] = _Sent(it.task_index, dst, cmd)
             self.outbox.append((dst, cmd))
             h.busy_until = max(h.busy_until, now + b.duration)
-        if h.turn.phase.name == "FAILED":
-            return f"task {it.task_index}: {h.turn.failure}"
+        if h.gang.phase.name == "FAILED":
+            k = next((i for i, t in enumerate(h.gang.turns) if t.failure), 0)
+            return f"task {h.intents[k].task_index}: {h.gang.failure}"
         return ""
 
     def _progress(self, run: _Run) -> str:
@@ -400,7 +415,7 @@ class BehaviourRunner:
             for sid, _ in sorted(set(run.mapping.struts.values())):
                 if pm.ModuleId.strut(sid) not in (skip or ()):  # the lost ones cannot hear it
                     self.outbox.append((pm.ModuleId.strut(sid), pm.StopAll(self._next_id())))
-        run.sent, run.waits, run.hinges = {}, {}, {}
+        run.sent, run.waits, run.hinges = {}, {}, None
         if run.step_times and run.step_times[-1][1] is None:
             run.step_times[-1] = (run.step_times[-1][0], now)
 

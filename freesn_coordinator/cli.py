@@ -10,6 +10,9 @@ Config (TOML)::
     fusion_interval_s = 0.5       # Alg. 1 / Eq. 20 rate
     broadcast_interval_s = 1.0    # identification broadcast repeat (Fig. 6)
     tolerance_deg = 12.0          # tilt tolerance a strut uses to answer a broadcast
+
+    [transport]                   # optional: "udp" (default) or "zenoh" (SPEC.md 1.1;
+    kind = "udp"                  # freesn_agent.transport_config; --transport, --router)
 """
 
 from __future__ import annotations
@@ -33,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_tool_arguments(
         p, "record every authentic datagram, tick and estimate (MCAP; replay: freesn replay)"
     )
+    from freesn_agent.transport_config import add_transport_arguments
+
+    add_transport_arguments(p)
 
 
 #: the [coordinator] table's keys with their defaults (None: required)
@@ -51,14 +57,16 @@ def load(path: str) -> dict[str, Any]:
     """Read and check a coordinator config; ``ConfigError`` names the file and the key."""
     from freesn_agent.config import parse_addr
     from freesn_agent.schema import Checker, read_toml
+    from freesn_agent.transport_config import parse_transport
 
     v = Checker(str(path))
-    doc = v.table(read_toml(path), "", {"coordinator"}, {"coordinator"})
+    doc = v.table(read_toml(path), "", {"coordinator", "transport"}, {"coordinator"})
     t = v.sub(doc, "coordinator", allowed=DEFAULTS, required={"key_file"})
     out: dict[str, Any] = {
         "listen": parse_addr(t.get("listen", DEFAULTS["listen"]), f"{path}: coordinator.listen"),
         "key_file": v.string(t["key_file"], "coordinator.key_file"),
         "epoch_file": v.optional_string(t.get("epoch_file"), "coordinator.epoch_file"),
+        "transport": parse_transport(doc, str(path)),
     }
     for k in ("heartbeat_timeout_s", "fusion_interval_s", "broadcast_interval_s", "tolerance_deg"):
         out[k] = v.number(t.get(k, DEFAULTS[k]), f"coordinator.{k}", 0.0, open_lo=True)
@@ -77,19 +85,28 @@ def check(path: str, c: dict[str, Any]) -> int:
     except ConfigError as exc:
         problems.append(str(exc))
     problems += epoch_problems(c["epoch_file"], f"{path}: coordinator.epoch_file")
+    try:  # [transport] / --transport: the carrier's package installed (opens nothing)
+        c["transport"].build()
+    except ConfigError as exc:
+        problems.append(str(exc))
     for line in problems:
         print(f"freesn: error: {line}", file=sys.stderr)
     if problems or key is None:
         return 2
-    print(f"{path}: ok (listen {c['listen']}, key {key.fingerprint()})")
+    print(
+        f"{path}: ok (listen {c['listen']}, transport {c['transport'].describe()}, "
+        f"key {key.fingerprint()})"
+    )
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
     from freesn_agent.keygen_cli import load_swarm_key
+    from freesn_agent.transport_config import with_arguments
     from protocol.signing import EpochStore, wall_clock_epoch
 
     c = load(args.config)
+    c["transport"] = with_arguments(c["transport"], args)
     if args.check:
         return check(args.config, c)
     from .core import CoordinatorCore
@@ -110,9 +127,10 @@ def run(args: argparse.Namespace) -> int:
     import logging
 
     logging.getLogger("freesn.coordinator").info(
-        "coordinator from %s: listen %s, key %s, epoch %d (%s)%s%s",
+        "coordinator from %s: listen %s, transport %s, key %s, epoch %d (%s)%s%s",
         args.config,
         ":".join(map(str, c["listen"])),
+        c["transport"].describe(),
         key.fingerprint(),
         epoch,
         c["epoch_file"] or "wall clock",
@@ -120,8 +138,12 @@ def run(args: argparse.Namespace) -> int:
         f", recording {args.record}" if args.record else "",
     )
 
+    tr = c["transport"]  # UDP: the daemon's own (it sheds superseded reports when behind)
+
     async def main() -> None:
-        svc = CoordinatorService(key, epoch, c["listen"], core=core)
+        svc = CoordinatorService(
+            key, epoch, c["listen"], core=core, transport=None if tr.kind == "udp" else tr.build()
+        )
         from .viz import start_tools  # --viz / --record (the 'viz' extra, imported if asked)
 
         meta = {"source": "freesn coordinator", "config": str(args.config)}
@@ -138,7 +160,6 @@ def run(args: argparse.Namespace) -> int:
     try:
         asyncio.run(main())
     except OSError as exc:
-        raise ConfigError(
-            f"{args.config}: coordinator.listen {c['listen']}: {exc.strerror}"
-        ) from None
+        where = "transport" if tr.kind != "udp" else f"coordinator.listen {c['listen']}"
+        raise ConfigError(f"{args.config}: {where}: {exc.strerror}") from None
     return 0

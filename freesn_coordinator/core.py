@@ -155,6 +155,9 @@ class CoordinatorCore:
         self.exclude_for = 2.0
         #: struts the last fusion left out because their estimates do not fit 𝔾 (why)
         self.unfit: dict[int, str] = {}
+        #: copies of 𝔾 without some struts, by (𝔾 version, struts) (see _topology_without)
+        self._without_cache: dict[tuple[int, frozenset[int]], Topology] = {}
+        self._edges_at_fusion = 0  # len(edges) at the last fusion (see tick)
         self._behave_seen: tuple[str, Any, int] | None = None
         self.outbox: list[Out] = []
         #: library execution (Fig. 11): Behave from a CLIENT, StrutReport.done, command acks
@@ -559,7 +562,15 @@ class CoordinatorCore:
         self.behave.on_ack(now, peer, command_id, ack)
 
     # ------------------------------------------------------------------ periodic
-    def tick(self, now: float) -> None:
+    def tick(self, now: float, *, lag: float = 0.0) -> None:
+        """The periodic work at ``now``: connectors whose track vanished, liveness, an
+        identification round when due, fusion every :attr:`fusion_interval` s, behaviours.
+        ``lag`` (s): how far the caller is behind its socket (the daemon measures it); liveness
+        is judged ``lag`` s earlier (:meth:`Registry.expire`), so an overloaded coordinator
+        does not time out modules whose datagrams wait unread; and while it is more than a
+        fusion interval behind and 𝔾 is still being learnt (edges added since the last fusion)
+        or over 10 % of the struts are left out as unfit (their reports still waiting), fusion
+        waits for them, up to 10 intervals."""
         for k in [k for k, v in self._last_place.items() if now - v[2] > self.return_window]:
             del self._last_place[k]
         for (sid, side), (node, tid, t) in list(self._leaving.items()):
@@ -569,7 +580,7 @@ class CoordinatorCore:
             e = self.edges.get((sid, side))
             if e is not None and e.node == node and e.track_id == tid:
                 self._disconnect(now, sid, side, "its track vanished", tell=True)
-        for m in self.registry.expire(now):
+        for m in self.registry.expire(now, lag):
             self._log(now, f"{m} down (no datagram for {self.registry.timeout} s)")
             if m.kind == pm.ModuleKind.NODE:
                 self._drop_node(now, m.num)
@@ -582,8 +593,21 @@ class CoordinatorCore:
                             self.topology.disconnect(m.num, side)
         if self.identifier.due(now):
             self.outbox.extend(self.identifier.round(now, self._unidentified_struts()))
-        if now - self._last_fusion >= self.fusion_interval:
-            self._last_fusion = now
+        since = now - self._last_fusion
+        # behind its socket while 𝔾 is still being learnt (edges added since the last fusion)
+        # or many struts' reports have not arrived (a restart, a starved process; a fusion of
+        # a fragmented 𝔾 costs ~10x a whole one): those reports come first, fusion waits (at
+        # most 10 intervals) for them
+        learning = len(self.edges) != self._edges_at_fusion
+        waiting = lag > self.fusion_interval and (
+            learning or len(self.unfit) > 0.1 * len(self.struts)
+        )
+        if since >= self.fusion_interval and not (waiting and since < 10 * self.fusion_interval):
+            # keep the phase (late ticks of an overloaded loop still fuse at the configured
+            # rate on average); after a gap of two intervals or more, restart it at now
+            late = since >= 2.0 * self.fusion_interval
+            self._last_fusion = now if late else self._last_fusion + self.fusion_interval
+            self._edges_at_fusion = len(self.edges)
             self.fuse(now)
         self.behave.tick(now, self.topology, self.registry.is_alive)
         self.outbox.extend(self.behave.drain())
@@ -603,23 +627,41 @@ class CoordinatorCore:
         self._log(now, f"behaviour {seen[0]} {run.phase.name.lower()}: {run.detail or what}")
 
     def estimates(self) -> Any:
-        from .fusion import ModuleEstimates
+        from .fusion import ModuleEstimates, reported_covariance
 
         q_h_n = {n: v.q_h_n for n, v in self.nodes.items() if n in self.topology.nodes()}
         q_h_s: dict[int, tuple[int, Any]] = {}
         yaw: dict[int, float] = {}
+        cov: dict[int, Any] = {}  # the struts' own accuracy (StrutReport 1.1 fields), if sent
+        yaw_var: dict[int, float] = {}
         for sid in self.topology.struts():
             sv = self.struts.get(sid)
             if sv is None or sv.report is None or sv.report.ref_node is None:
                 continue
             q_h_s[sid] = (sv.report.ref_node.num, sv.report.q_h_s)
+            c = reported_covariance(sv.report.q_h_s_cov)
+            if c is not None:
+                cov[sid] = c
             if sv.report.yaw_diff is not None:
                 yaw[sid] = sv.report.yaw_diff
-        return ModuleEstimates(q_h_n=q_h_n, q_h_s=q_h_s, yaw_diff=yaw)
+                if sv.report.yaw_var is not None:
+                    yaw_var[sid] = sv.report.yaw_var
+        return ModuleEstimates(q_h_n, q_h_s, yaw, q_h_s_cov=cov, yaw_var=yaw_var)
 
     def _topology_without(self, struts: set[int]) -> Topology:
-        """A copy of 𝔾 without ``struts`` (for isolating a fusion failure)."""
-        return self.topology.without(struts)
+        """A copy of 𝔾 without ``struts`` (for isolating a fusion failure, and leaving out the
+        unfit struts).  The last few copies are kept while 𝔾 does not change, with the group
+        plans cached on them: a copy built afresh per fusion costs its plans every time
+        (~0.2 s at 600 modules), which under overload starves the reports that would make the
+        struts fit again."""
+        key = (self.topology.version, frozenset(struts))
+        cache = self._without_cache
+        topo = cache.get(key)
+        if topo is None:
+            if len(cache) >= 4 or any(k[0] != key[0] for k in cache):
+                cache.clear()
+            topo = cache[key] = self.topology.without(struts)
+        return topo
 
     def _fuse_on(self, topo: Topology, est: Any) -> Any:
         """Alg. 1 on ``topo`` (+ Eq. 20; an optimiser failure keeps the tree estimate)."""

@@ -4,7 +4,23 @@ events, systemd notify/watchdog, signals, lifecycle).
 
 It declares one loop, the core's ``tick`` (liveness, identification rounds, fusion) at
 ``tick_hz``; an exception in ``tick`` ends the loop (no ``recover`` types), so the watchdog stops
-pinging.  Received messages go to :meth:`CoordinatorCore.on_message` with the sender's boot
+pinging; ticks missed under overload are skipped, not run back to back.
+
+Overload (issue 16): when the coordinator cannot keep up with what its socket receives, it
+degrades instead of cascading.  The UDP transport measures how far the reader is behind its
+socket (:meth:`protocol.transport.UdpTransport.receive_lag`: the kernel arrival time of the
+newest datagram read, frozen while the kernel drops at the full socket); every tick hands that
+lag to the link (``Link.receive_lag``) and to the
+core (``tick(now, lag=...)``), so liveness is judged on the arrivals read and no module whose
+datagrams wait unread is timed out (no detach, no re-identification traffic that would keep it
+behind).  The transport reads its socket empty at every wake-up into a
+:class:`protocol.backlog.Backlog`, which keeps every command, ack, Hello, identification answer
+and status query (handed on first) but only the newest report and heartbeat of each module, and
+hands it on one batch per turn of the event loop: the work shed is the per-report bookkeeping
+of superseded reports; the tick (fusion, identification) runs between batches and status
+queries are neither dropped by a full socket nor queued behind reports.
+
+Received messages go to :meth:`CoordinatorCore.on_message` with the sender's boot
 epoch; a command sent to the coordinator is acked UNSUPPORTED.
 
 Destinations: a unicast module is sent to the address its datagrams come from (the link's peer
@@ -39,6 +55,7 @@ from protocol import messages as pm
 from protocol.faults import FaultConfig
 from protocol.link import CommandAcked, CommandFailed, Event, PeerDown, PeerUp, Received
 from protocol.signing import KeyRing, SwarmKey
+from protocol.transport import Transport, UdpTransport
 
 from .core import CoordinatorCore, Out
 
@@ -50,7 +67,9 @@ _MODULES = (pm.ModuleKind.NODE, pm.ModuleKind.STRUT)
 
 class CoordinatorService(ServiceShell):
     """Runs the coordinator on ``listen`` (``core`` defaults to a :class:`CoordinatorCore`
-    with default settings)."""
+    with default settings) over ``transport`` (default: UDP that sheds superseded reports while
+    behind, see the module docstring; a :class:`~protocol.transport_zenoh.ZenohTransport` for
+    Zenoh)."""
 
     def __init__(
         self,
@@ -63,6 +82,7 @@ class CoordinatorService(ServiceShell):
         notifier: Notifier | None = None,
         tick_hz: float = 20.0,
         peer_table: str | bool | None = None,
+        transport: Transport | None = None,
     ) -> None:
         self.core = core or CoordinatorCore()
         super().__init__(
@@ -75,7 +95,13 @@ class CoordinatorService(ServiceShell):
             notifier=notifier,
             peer_table=peer_table,
         )
+        self.transport = transport if transport is not None else UdpTransport(shed=True, batch=128)
         self.tick_hz = tick_hz
+        #: how far behind its socket the coordinator was at the last tick, and at worst (s)
+        self.receive_lag = 0.0
+        self.max_receive_lag = 0.0
+        #: ticks skipped because the loop was more than a period late
+        self.ticks_skipped = 0
         #: observers (freesn_coordinator.record.Recorder): ``received(now, ev)`` with every
         #: authentic message before the core sees it, ``ticked(now)`` after every core tick
         self.observers: list[Any] = []
@@ -86,19 +112,31 @@ class CoordinatorService(ServiceShell):
         self._last_tick: float | None = None
         self._t_bound = 0.0  # the event times logged are seconds since the socket was bound
         self._late = RateLimited(log)
-        self.every("tick", tick_hz, self._tick)
+        self.every("tick", tick_hz, self._tick, on_overrun=self._skipped)
+
+    def _skipped(self) -> None:
+        self.ticks_skipped += 1
 
     def _tick(self, now: float) -> None:
         period = 1.0 / self.tick_hz
+        lag_of = getattr(self.transport, "receive_lag", None)
+        lag = float(lag_of(now)) if lag_of is not None else 0.0
+        self.receive_lag = lag
+        self.max_receive_lag = max(self.max_receive_lag, lag)
+        if self.endpoint is not None:
+            self.endpoint.link.receive_lag = lag
         if self._last_tick is not None and now - self._last_tick > 3.0 * period:
             self._late.hit(
                 now,
-                "coordinator cannot keep its %g Hz tick: %.2f s between ticks (overload)",
+                "coordinator cannot keep its %g Hz tick: %.2f s between ticks, %.2f s behind "
+                "its socket (overload: superseded reports are shed, liveness is judged on the "
+                "arrivals read)",
                 self.tick_hz,
                 now - self._last_tick,
+                lag,
             )
         self._last_tick = now
-        self.core.tick(now)
+        self.core.tick(now, lag=lag)
         for o in self.observers:
             o.ticked(now)
         self.forward_events()
@@ -139,6 +177,9 @@ class CoordinatorService(ServiceShell):
         self._t_bound = now
         assert self.endpoint is not None
         self.endpoint.link.set_health(pm.Health(pm.HealthStatus.OK))
+        # the link checks peer liveness on its own timer: it asks the transport how far
+        # behind it is then (right after a stall that timer may run before the next tick)
+        self.endpoint.link.lag_source = getattr(self.transport, "receive_lag", None)
 
     def route(self, dst: pm.ModuleId) -> Sequence[Dest] | None:
         assert self.endpoint is not None

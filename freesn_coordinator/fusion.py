@@ -63,8 +63,22 @@ __all__ = [
     "build_plan",
     "fuse",
     "plan_for",
+    "reported_covariance",
     "unfit_struts",
 ]
+
+
+def reported_covariance(upper: ArrayLike) -> F64 | None:
+    """The (3, 3) attitude covariance (rad²) of a ``StrutReport.q_h_s_cov`` upper triangle
+    ``(xx, xy, xz, yy, yz, zz)``, or ``None`` when it is not given (all zero), not finite or
+    not positive semidefinite (SPEC §5: a receiver then treats it as not given)."""
+    u = np.asarray(upper, dtype=np.float64)
+    if u.shape != (6,) or not np.all(np.isfinite(u)) or not np.any(u):
+        return None
+    m = np.array([[u[0], u[1], u[2]], [u[1], u[3], u[4]], [u[2], u[4], u[5]]])
+    if np.linalg.eigvalsh(m)[0] < -1e-12 * max(float(np.trace(m)), 1e-300):
+        return None
+    return m
 
 
 class FusionError(ValueError):

@@ -6,6 +6,15 @@ declared dead by :meth:`Registry.expire`, which returns the modules that just di
 can update the topology (a killed agent is noticed within ``timeout`` + one tick).  A module
 that speaks again is alive again (re-integrated).  Its heartbeats' health and link drops are
 kept for ``freesn status``.
+
+Silence is judged on the clock of the arrivals read, not on the wall: while the coordinator is
+itself behind its socket by ``lag`` s (datagrams waiting unread, measured by the transport:
+:meth:`protocol.transport.UdpTransport.receive_lag`), :meth:`Registry.expire` compares against
+``now - lag``, so a module whose datagrams wait unread is not declared dead, and an overloaded
+coordinator does not start detaching and re-identifying a swarm that is fine (the cascade of
+issue 16).  A module that really went silent is still noticed: ``timeout`` after its last
+datagram, on that clock.  With ``lag`` 0 (the default, and every sans-IO test) the rule is the
+plain timeout.
 """
 
 from __future__ import annotations
@@ -64,10 +73,13 @@ class Registry:
             e.loop_hz = h.loop_hz
             e.drops = drops
 
-    def expire(self, now: float) -> list[pm.ModuleId]:
+    def expire(self, now: float, lag: float = 0.0) -> list[pm.ModuleId]:
+        """Declare dead (and return) the alive modules silent for more than :attr:`timeout` s
+        at ``now - lag`` (``lag``: how far the caller is behind its socket, s; see above)."""
+        at = now - max(0.0, lag)
         dead = []
         for e in self.modules.values():
-            if e.alive and now - e.last_seen > self.timeout:
+            if e.alive and at - e.last_seen > self.timeout:
                 e.alive = False
                 e.deaths += 1
                 dead.append(e.module)

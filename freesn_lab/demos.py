@@ -6,7 +6,9 @@ with the world's *truth* as the state — no agents, no estimators, no protocol.
 goes through the runtime's own shortest-arc controller (:class:`freesn_agent.control.arc.
 ArcController`, Eq. 21–26) fed with the true ``q_h_s``; a ``hinge`` task through the runtime's
 hinge turn (:class:`freesn_agent.control.hinge.HingeTurn`: align ``x_V`` normal to the hinge,
-then timed constant-speed wheel bursts — what ``WheelDrive`` commands carry) on the same truth; a
+then timed constant-speed wheel bursts — what ``WheelDrive`` commands carry), the hinge tasks of
+one step run together as one :class:`~freesn_agent.control.hinge.HingeGang` as the coordinator's
+runner runs them, on the same truth; a
 ``magnet`` task commands the lifter and
 ends when it is there; a ``drive`` task holds raw wheel speeds for its duration; ``wait`` and
 ``sync`` as the sequencer has them (tasks between two ``sync`` run in parallel).  The behaviour is
@@ -34,7 +36,7 @@ from numpy.typing import NDArray
 
 from freesn_agent import quat
 from freesn_agent.control.arc import ArcController, ArcGains
-from freesn_agent.control.hinge import HingeGains, HingeTurn
+from freesn_agent.control.hinge import HingeGains, HingeGang, HingeTurn
 from freesn_agent.frames import tangent_basis
 from freesn_agent.ids import Side
 from freesn_coordinator.library import Behaviour, Mapping, Task, load_behaviour, match
@@ -102,6 +104,9 @@ class StepResult:
     expected: list[Edge]
     com: list[float]
     nodes: dict[int, list[float]] = field(default_factory=dict)  # node centres (m, W)
+    #: smallest angle (deg) between two connectors on one node during the step (the
+    #: localizer separates arrays ≥ 55° apart, Sec. III-B)
+    separation_deg: float = 180.0
     ok: bool = True
     reason: str = ""
 
@@ -150,6 +155,7 @@ class DemoReport:
                     "cpu_s": s.cpu_s,
                     "events": s.events,
                     "configuration_as_expected": s.matches,
+                    "separation_deg": s.separation_deg,
                     "ok": s.ok,
                     "reason": s.reason,
                 }
@@ -167,6 +173,26 @@ def centre_of_mass(world: Any) -> F64:
     total = spec.node_mass * len(world.node_ids) + spec.strut_mass * len(world.strut_ids)
     out: F64 = np.sum(p, axis=0) / total
     return out
+
+
+def connector_separation(world: Any) -> float:
+    """Smallest angle (deg) between two connectors on one node of ``world``: the directions from
+    the node centre to the centres of its attached struts (the arrays' directions, Sec. III-B;
+    180 with fewer than two on every node)."""
+    dirs: dict[int, list[F64]] = {}
+    for sid, lo, up in world.edges():
+        for nid in (lo, up):
+            if nid is not None:
+                v = world.strut_position(sid) - world.node_position(nid)
+                dirs.setdefault(nid, []).append(v / np.linalg.norm(v))
+    worst = -1.0  # the largest cosine: the closest pair
+    for vs in dirs.values():
+        if len(vs) > 1:
+            m = np.array(vs)
+            c = m @ m.T
+            np.fill_diagonal(c, -1.0)
+            worst = max(worst, float(c.max()))
+    return math.degrees(math.acos(max(-1.0, min(1.0, worst))))
 
 
 def true_topology(world: Any) -> Topology:
@@ -276,6 +302,8 @@ def run_behaviour(
         expected = _expect(world, running, expected, attach_queue, asked)
         events: list[str] = []
         ok, reason = True, ""
+        separation = connector_separation(world)
+        gang: list[HingeGang] = []
         while True:
             elapsed = world.time - s0
             if all(r.done for r in running) and elapsed >= duration - 1e-9:
@@ -287,10 +315,12 @@ def run_behaviour(
                 break
             try:
                 _control(world, running, elapsed)
+                _hinges(world, running, gang)
             except _TaskFailed as exc:
                 ok, reason = False, f"step {k}: {exc}"
                 break
             rep = world.step(dt)
+            separation = min(separation, connector_separation(world))
             for e in rep.events:
                 events.append(e)
                 kind, s, sd = e.split()[:3]
@@ -312,6 +342,7 @@ def run_behaviour(
             expected=expected,
             com=[float(x) for x in centre_of_mass(world)],
             nodes={n: [float(x) for x in world.node_position(n)] for n in world.node_ids},
+            separation_deg=separation,
             ok=ok,
             reason=reason,
         )
@@ -398,31 +429,8 @@ def _control(world: Any, running: list[_Running], elapsed: float) -> None:
             if world.connection(r.strut_id, r.side) is not None:
                 world.set_wheel_speeds(r.strut_id, r.side, wl, wr)
             r.done = True
-        elif t.kind == "hinge" and not r.done:
-            q = _q_vehicle(world, r)
-            if r.hinge is None:
-                other = world.connection(r.strut_id, r.side.other) is not None
-                r.hinge = HingeTurn(
-                    r.side,
-                    p["axis"],
-                    p.get("target"),
-                    angle=p.get("angle"),
-                    other_attached=other,
-                    gains=HingeGains(rate=p.get("rate", HingeGains.rate)),
-                )
-            now = world.time
-            for b in r.hinge.poll(now, q):
-                r.bursts[b.side] = (b.left, b.right, now + b.duration)
-            for side, (wl, wr, until) in list(r.bursts.items()):
-                if now + 1e-9 >= until:
-                    wl, wr = 0.0, 0.0
-                    del r.bursts[side]
-                if world.connection(r.strut_id, side) is not None:
-                    world.set_wheel_speeds(r.strut_id, side, wl, wr)
-            if r.hinge.done and not r.bursts:
-                r.done = True
-                if r.hinge.failure:
-                    raise _TaskFailed(f"task {t.index}: {r.hinge.failure}")
+        elif t.kind == "hinge":
+            pass  # the step's hinge gang, below
         elif t.kind == "vehicle" and not r.done:
             q = _q_vehicle(world, r)
             tgt = p["target"]
@@ -433,6 +441,49 @@ def _control(world: Any, running: list[_Running], elapsed: float) -> None:
                 world.set_wheel_speeds(r.strut_id, r.side, 0.0, 0.0)
             else:
                 world.set_wheel_speeds(r.strut_id, r.side, cmd.wheel_left, cmd.wheel_right)
+
+
+def _hinges(world: Any, running: list[_Running], gang: list[HingeGang]) -> None:
+    """The step's ``hinge`` tasks as one :class:`HingeGang` (members whose far side holds the
+    same node share one remaining angle), on the true ``q_h_s``; ``gang``: its one-element
+    holder, made at the first call."""
+    runs = [r for r in running if r.task.kind == "hinge"]
+    if not runs or all(r.done for r in runs):
+        return
+    qs = [_q_vehicle(world, r) for r in runs]
+    if not gang:
+        turns = []
+        for r in runs:
+            p = r.task.params
+            other = world.connection(r.strut_id, r.side.other) is not None
+            r.hinge = HingeTurn(
+                r.side,
+                p["axis"],
+                p.get("target"),
+                angle=p.get("angle"),
+                other_attached=other,
+                gains=HingeGains(rate=p.get("rate", HingeGains.rate)),
+            )
+            turns.append(r.hinge)
+        bodies = [world.connection(r.strut_id, r.side.other) for r in runs]
+        gang.append(HingeGang(turns, bodies))
+    g = gang[0]
+    now = world.time
+    for k, b in g.poll(now, list(qs)):
+        runs[k].bursts[b.side] = (b.left, b.right, now + b.duration)
+    for r in runs:
+        for side, (wl, wr, until) in list(r.bursts.items()):
+            if now + 1e-9 >= until:
+                wl, wr = 0.0, 0.0
+                del r.bursts[side]
+            if world.connection(r.strut_id, side) is not None:
+                world.set_wheel_speeds(r.strut_id, side, wl, wr)
+    if g.done and not any(r.bursts for r in runs):
+        for r in runs:
+            r.done = True
+        if g.failure:
+            k = next((i for i, r in enumerate(runs) if r.hinge and r.hinge.failure), 0)
+            raise _TaskFailed(f"task {runs[k].task.index}: {g.failure}")
 
 
 def run_demo(name: str, seed: int = 0, **kw: Any) -> DemoReport:

@@ -29,6 +29,16 @@ over the front edge (normal 0°), then the edges at +60°, 0°, −60° advance 
 travel; the centre of mass of the whole structure moves the same up to where the apex strut ends
 (±0.43 kg · 0.1 m / 4.25 kg ≈ ±1 cm).
 
+Connector separation: the node's localizer tells arrays apart only when they are at least 55°
+apart on the sphere (Sec. III-B), so every vehicle target of a free arm (the opened strut, the
+apex strut) should stay at least ``MIN_SEPARATION_DEG`` from the other connectors of its node
+at that moment of the plan (:func:`clear_target`: the nearest direction that is, when the wanted
+one is not).  The apex strut's targets are cleared: leaning back once the apex has landed it lay
+32° from the two front struts, and the node's localizer merged them (what stopped the roll in
+the swarm).  The free arm's shift "horizontal towards the hinge" is *not* cleared: it lies 30°
+from both base struts of its node, but raised out of their way (63°) it changed the rear
+raise's dynamics and the truth-driven run failed in roll 2 — open.
+
 Run ``python -m freesn_lab.rolling`` to print the behaviour file.  Targets are unit vectors in the
 H frame of the node a vehicle sits on, taken as aligned with W (a node's H frame follows its yaw
 only, and every hinge here is horizontal).
@@ -65,6 +75,57 @@ STRUTS = {
     "top": ("d", None),
 }
 TOP = "top"
+#: least angle (deg) between a free arm's target and the other connectors of its node: the
+#: localizer's 55° (Sec. III-B) plus room for the arm's control error and the node's roll
+MIN_SEPARATION_DEG = 65.0
+
+
+def _sphere(n: int = 6000) -> F64:
+    """``(n, 3)`` near-uniform unit vectors (Fibonacci lattice), the candidates of
+    :func:`clear_target`."""
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    phi = math.pi * (3.0 - math.sqrt(5.0)) * k
+    r = np.sqrt(1.0 - z * z)
+    out: F64 = np.column_stack([r * np.cos(phi), r * np.sin(phi), z])
+    return out
+
+
+_CANDIDATES = _sphere()
+#: separation (deg) the free arm's shift towards the hinge keeps from its node's base struts
+#: (None: the shift is not cleared; see the module docstring)
+ARM_CLEAR_DEG: float | None = None
+
+
+#: least elevation (rad) of a moved target: a free arm never points into the table (the world
+#: has no strut–table contact to stop it)
+MIN_ELEVATION = math.radians(5.0)
+
+
+def clear_target(
+    target: F64,
+    others: list[F64],
+    min_deg: float = MIN_SEPARATION_DEG,
+    max_elevation: float = math.pi / 2,
+) -> F64:
+    """``target`` (unit) if it is at least ``min_deg`` from every unit vector of ``others``,
+    else the nearest direction that is and rises at least ``MIN_ELEVATION`` and at most
+    ``max_elevation`` (rad) (candidates on a 6,000-point lattice, ≈ 2.6° apart)."""
+    t = _unit(target)
+    if not others:
+        return t
+    o = np.array([_unit(v) for v in others])
+    c = math.cos(math.radians(min_deg))
+    if float((o @ t).max()) <= c:
+        return t
+    z = _CANDIDATES[:, 2]
+    ok = ((_CANDIDATES @ o.T).max(axis=1) <= c) & (z >= math.sin(MIN_ELEVATION))
+    ok &= z <= math.sin(max_elevation)
+    if not ok.any():
+        raise ValueError(f"no direction {min_deg} deg clear of {len(others)} connectors")
+    cand = _CANDIDATES[ok]
+    out: F64 = cand[int(np.argmax(cand @ t))]
+    return out
 
 
 def _unit(v: F64) -> F64:
@@ -178,6 +239,27 @@ def _top_node() -> str:
     return STRUTS[TOP][0]
 
 
+def _others_on(
+    node: str, moving: str, pos: dict[str, F64], free: dict[str, tuple[str, F64]], opened: str
+) -> list[F64]:
+    """Directions (unit, W ≈ H) of the connectors on ``node`` other than ``moving``'s: a strut
+    held at both ends points at its other node, a free arm (``free``: strut -> (its node, its
+    last target)) along its target; ``opened`` is held only on its node in ``free``."""
+    out = []
+    for name, (lo, up) in STRUTS.items():
+        if name == moving or node not in (lo, up):
+            continue
+        if name in free:
+            on, d = free[name]
+            if on == node:
+                out.append(d)
+            continue
+        other = up if lo == node else lo
+        if other is not None and name != opened:
+            out.append(_unit(pos[other] - pos[node]))
+    return out
+
+
 def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
     """The behaviour file's text: configuration plus ``rolls`` rolls of meta-tasks."""
     pos = {k: v.copy() for k, v in NODES.items()}
@@ -200,21 +282,38 @@ def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
     lines += ["]", ""]
     out = "\n".join(lines) + "\n"
     top = _top_node()
+    up = np.array([0.0, 0.0, 1.0])
+    free: dict[str, tuple[str, F64]] = {TOP: (top, up)}  # free arms: strut -> (node, target)
+
+    def vehicle(
+        strut: str,
+        node: str,
+        target: F64,
+        at: dict[str, F64],
+        opened: str,
+        min_deg: float = MIN_SEPARATION_DEG,
+    ) -> str:
+        """A vehicle task whose target keeps ``min_deg`` clear of the node's other connectors
+        (at the plan positions ``at``)."""
+        others = _others_on(node, strut, at, free, opened)
+        t = clear_target(target, others, min_deg=min_deg)
+        free[strut] = (node, t)
+        return _vehicle(strut, node, t)
+
     for k, roll in enumerate(plan(pos, rolls)):
         h1, h2, r, p = roll.h1, roll.h2, roll.rear, roll.apex
         nf = roll.normal
-        up = np.array([0.0, 0.0, 1.0])
+        op = roll.opened
         out += f"# ---- roll {k + 1}: over the edge {h1}-{h2}, {r} rises, {p} comes down\n"
         # 1. open: the rear–apex strut lets go of the apex; the top strut shifts back
-        free_side = _side_on(roll.opened, p)
-        out += _magnet(roll.opened, p, free_side, 0.010) + _change(
-            "disconnect", roll.opened, free_side
-        )
+        free_side = _side_on(op, p)
+        out += _magnet(op, p, free_side, 0.010) + _change("disconnect", op, free_side)
         out += SYNC
+        free[op] = (r, _unit(pos[p] - pos[r]))
         # the freed arm leans back (centre of mass behind the hinge while the front comes down)
         arm_dir = _unit(pos[p] - pos[r])
         back = _unit(-abs(arm_dir @ nf) * nf + (arm_dir @ up) * up)
-        out += _vehicle(roll.opened, r, back) + SYNC
+        out += vehicle(op, r, back, pos, op) + SYNC  # (≥ 59° clear as it is)
         # 2. lower the front arm: p about the hinge through waypoints
         u = _unit(pos[h2] - pos[h1])
         ang = _hinge_angle(pos[h1], u, pos[p], roll.p_new)
@@ -224,15 +323,22 @@ def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
                 out += _hinge(_strut_between(h, p), h, x - pos[h], u)
             # the apex strut stays upright while p is behind the hinge, then leans back
             behind = (x - pos[h1]) @ nf < 0.0
-            out += _vehicle(TOP, top, up if behind else -nf + 0.2 * up)
+            at = {**pos, p: x}
+            out += vehicle(TOP, top, up if behind else -nf + 0.2 * up, at, op)
             out += SYNC
         pos[p] = roll.p_new
         # 3. the top struts shift forward: the apex strut over the front, the free arm
-        #    horizontal towards the hinge (the least moment the rear must lift)
+        #    towards the hinge (the least moment the rear must lift; raised clear of the base
+        #    struts on its node)
         ang_r = _hinge_angle(pos[h1], u, pos[r], roll.r_new)
-        out += _vehicle(TOP, top, up + 0.3 * nf)
-        out += _vehicle(roll.opened, r, nf) + SYNC  # horizontal: least moment about the hinge
-        out += _vehicle(TOP, top, nf + 0.2 * up) + SYNC
+        out += vehicle(TOP, top, up + 0.3 * nf, pos, op)
+        # (kept low: raised out of the base struts' way the arm pulls its node over the top of
+        # the raise; so it turns aside, horizontal, nearly along the hinge)
+        if ARM_CLEAR_DEG is None:  # not cleared: see the module docstring
+            out += _vehicle(op, r, nf) + SYNC
+        else:
+            out += vehicle(op, r, nf, pos, op, min_deg=ARM_CLEAR_DEG) + SYNC
+        out += vehicle(TOP, top, nf + 0.2 * up, pos, op) + SYNC
         # raise the rear arm: r about the hinge up to the new apex (hinge turns, constant
         # Eq. 26 wheel speeds with x_V normal to the rear face)
         for i in range(1, RAISE_STAGES + 1):
@@ -240,13 +346,19 @@ def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
             for h in (h1, h2):
                 out += _hinge(_strut_between(h, r), h, x - pos[h], u)
             if top == r:
-                out += _vehicle(TOP, top, nf + 0.2 * up)
+                out += vehicle(TOP, top, nf + 0.2 * up, {**pos, r: x}, op)
             out += SYNC
+        # the rear node turned with its face: its free arm's direction turned with it
+        on, d = free[op]
+        free[op] = (on, _rotate(d, u, ang_r))
+        if top == r:
+            free[TOP] = (top, _rotate(free[TOP][1], u, ang_r))
         pos[r] = roll.r_new
         # 4. close: the arm points at p' and captures it; the apex strut stands up
-        out += _vehicle(roll.opened, r, roll.p_new - roll.r_new) + SYNC
-        out += _magnet(roll.opened, p, free_side, 0.0)
-        out += _change("connect", roll.opened, free_side, p) + SYNC
+        out += _vehicle(op, r, roll.p_new - roll.r_new) + SYNC
+        del free[op]
+        out += _magnet(op, p, free_side, 0.0)
+        out += _change("connect", op, free_side, p) + SYNC
     return out
 
 

@@ -23,7 +23,9 @@ Everything is vectorised over all arrays of all nodes: one call serves a whole s
 connector's tables are built (≈ 8 s CPU at l_max 160, 4 s at 96; 3.4 MB) or loaded from the disk
 cache (``FREESN_SIM_CACHE``) the first time it appears; the patch response is the nominal array's,
 built once (≈ 15 s, 7 MB) and shared.  Arrays farther from the shell than the
-tables' 11 mm (free connectors nearby) are passed to the direct model.
+tables' 11 mm (free connectors nearby) are passed to the direct model.  The interpolation kernels
+and the gap-node caches (a connector whose magnet alone moves costs the gap sums only) are in
+:mod:`freesn_sim.tableinterp`.
 """
 
 from __future__ import annotations
@@ -44,11 +46,11 @@ from .field import EARTH_FIELD_W, ArrayPose, NodeFieldModel, resolve_shell
 from .response import (
     N_MOMENTS,
     MotionGrid,
-    TableGrid,
     connector_key,
     connector_response,
 )
 from .shell import ShellModel
+from .tableinterp import GapNodeCache, gap_axis, interpolate
 from .variation import StrutVariation
 
 F64 = NDArray[np.float64]
@@ -56,106 +58,6 @@ I64 = NDArray[np.int64]
 
 #: interactions bounded below this (T) are not evaluated: 10 nT, 1/150 of an MLX90393 LSB
 NEGLIGIBLE = 1e-8
-
-# ---------------------------------------------------------------------- interpolation kernels
-
-
-def _hermite(x: F64, x0: F64, x1: F64, x2: F64, x3: F64) -> F64:
-    """Weights ``(4, N)`` of the cubic Hermite interpolant on nodes x0 ≤ x1 < x2 ≤ x3 at
-    x ∈ [x1, x2], slopes by central differences (Catmull-Rom on uniform nodes)."""
-    h = x2 - x1
-    s = np.clip((x - x1) / h, 0.0, 1.0)
-    s2, s3 = s * s, s * s * s
-    h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
-    h01, h11 = -2 * s3 + 3 * s2, s3 - s2
-    ca = h10 * h / (x2 - x0)
-    cb = h11 * h / (x3 - x1)
-    out: F64 = np.stack([-ca, h00 - cb, h01 + ca, cb])
-    return out
-
-
-def gap_axis(nodes: F64, gap: F64, cubic: bool) -> tuple[I64, F64]:
-    """Node indices and weights ``(N, 4)`` (cubic) or ``(N, 2)`` (linear) on the gap axis;
-    gaps are clamped to the nodes' range, the end intervals use one-sided slopes."""
-    n = len(nodes)
-    g = np.clip(gap, nodes[0], nodes[-1])
-    i1 = np.clip(np.searchsorted(nodes, g, side="right") - 1, 0, n - 2)
-    if not cubic:
-        s = (g - nodes[i1]) / (nodes[i1 + 1] - nodes[i1])
-        return np.stack([i1, i1 + 1], -1), np.stack([1.0 - s, s], -1)
-    idx = np.stack([np.maximum(i1 - 1, 0), i1, i1 + 1, np.minimum(i1 + 2, n - 1)], -1)
-    x = nodes[idx]
-    return idx, _hermite(g, x[:, 0], x[:, 1], x[:, 2], x[:, 3]).T
-
-
-def theta_axis(nodes: F64, theta: F64, cubic: bool) -> tuple[I64, NDArray[np.bool_], F64]:
-    """Indices, pole flips and weights ``(N, k)`` on the polar-angle axis ``nodes`` (rad,
-    0 … π).  Cubic: the neighbours beyond a pole are the mirrored nodes (θ → −θ, 2π − θ), read
-    at φ + π (``flip``)."""
-    n = len(nodes)
-    it = np.clip(np.searchsorted(nodes, theta, side="right") - 1, 0, n - 2)
-    if not cubic:
-        s = np.clip((theta - nodes[it]) / (nodes[it + 1] - nodes[it]), 0.0, 1.0)
-        idx = np.stack([it, it + 1], -1)
-        return idx, np.zeros(idx.shape, dtype=bool), np.stack([1.0 - s, s], -1)
-    ext = np.concatenate([[-nodes[1]], nodes, [2.0 * math.pi - nodes[-2]]])
-    j = it[:, None] + np.arange(-1, 3)[None, :]  # node indices it-1 … it+2
-    x = ext[j + 1]
-    flip = (j < 0) | (j > n - 1)
-    idx = np.where(j < 0, -j, np.where(j > n - 1, 2 * (n - 1) - j, j))
-    w = _hermite(theta, x[:, 0], x[:, 1], x[:, 2], x[:, 3]).T
-    return idx, flip, w
-
-
-def phi_axis(n_phi: int, phi: F64, cubic: bool) -> tuple[I64, F64]:
-    """Indices and weights ``(N, k)`` on the periodic, uniform azimuth axis of ``n_phi``
-    nodes (φ in rad, any range)."""
-    u = np.mod(phi * (n_phi / (2.0 * math.pi)), n_phi)
-    i = np.floor(u).astype(np.int64)
-    s = u - i
-    if not cubic:
-        return np.stack([i % n_phi, (i + 1) % n_phi], -1), np.stack([1.0 - s, s], -1)
-    s2, s3 = s * s, s * s * s
-    w = np.stack(
-        [
-            -0.5 * (s3 - 2 * s2 + s),
-            (2 * s3 - 3 * s2 + 1) - 0.5 * (s3 - s2),
-            (-2 * s3 + 3 * s2) + 0.5 * (s3 - 2 * s2 + s),
-            0.5 * (s3 - s2),
-        ],
-        -1,
-    )
-    return (i[:, None] + np.arange(-1, 3)[None, :]) % n_phi, w
-
-
-def interpolate(
-    flat: NDArray[np.float32],
-    base: I64,
-    tg: TableGrid,
-    v: F64,
-    gi: I64,
-    gw: F64,
-    cubic_angles: bool,
-) -> F64:
-    """Tensor-product interpolation of tables stored ``flat (rows, C)`` at unit vectors
-    ``v (N, 3)`` (table frame), one table per point starting at row ``base (N,)``; a table is
-    ``(n_gap, nθ, nφ, C)`` on grid ``tg`` and ``gi, gw (N, kg)`` are the gap indices and weights.
-    Returns ``(N, C)``."""
-    theta = np.arccos(np.clip(v[:, 2], -1.0, 1.0))
-    phi = np.arctan2(v[:, 1], v[:, 0])
-    nt, npz = len(tg.theta), len(tg.phi)
-    ti, tflip, tw = theta_axis(tg.theta, theta, cubic_angles)
-    pi, pw = phi_axis(npz, phi, cubic_angles)
-    p = (pi[:, None, :] + (npz // 2) * tflip[:, :, None]) % npz  # (N, kt, kp)
-    row = gi[:, :, None] * nt + ti[:, None, :]  # (N, kg, kt)
-    idx = base[:, None, None, None] + row[..., None] * npz + p[:, None, :, :]
-    w = gw[:, :, None, None] * tw[:, None, :, None] * pw[:, None, None, :]
-    n = len(v)
-    vals = np.take(flat, idx.reshape(n, -1), axis=0)  # (N, K, C) float32
-    # float32 products and sums: ≤ 1e-6 relative, 0.04 µT at 40 mT (measured ≤ 0.01 µT)
-    out: F64 = np.matmul(w.astype(np.float32).reshape(n, 1, -1), vals)[:, 0, :].astype(np.float64)
-    return out
-
 
 # ---------------------------------------------------------------------- the model
 
@@ -170,7 +72,10 @@ class PoseFieldModel:
     the saturated patches; ``interaction``: add the first-order interaction of arrays through
     the saturation (module docstring); ``min_pair_angle`` (rad): pairs of arrays closer than this
     (below the paper's 55° minimum, Sec. III-B) are left without it; ``cache_dir``: disk cache of
-    the connector tables (default ``FREESN_SIM_CACHE``, :mod:`freesn_sim.response`).
+    the connector tables (default ``FREESN_SIM_CACHE``, :mod:`freesn_sim.response`);
+    ``gap_cache``: keep the angular interpolations per array pose (:class:`GapNodeCache`), so a
+    connector whose magnet alone moves costs the gap sums only (sums in float64 of the float32
+    tables: within 1e-8 T of the float32 sums of ``gap_cache=False``, and exactly equivariant).
     """
 
     def __init__(
@@ -182,6 +87,7 @@ class PoseFieldModel:
         interaction: bool = True,
         min_pair_angle: float = math.radians(40.0),
         cache_dir: str | Path | None = None,
+        gap_cache: bool = True,
     ) -> None:
         self.spec = spec
         self.shell = resolve_shell(shell, spec)
@@ -214,6 +120,8 @@ class PoseFieldModel:
         self._keys: list[str] = []
         self._by_content: dict[bytes, int] = {}  # variation + side fingerprint -> table index
         self._direct: NodeFieldModel | None = None
+        self.gap_cache = gap_cache
+        self.caches = {name: GapNodeCache() for name in ("field", "load", "interaction")}
 
     # ------------------------------------------------------------------ tables
     @property
@@ -343,6 +251,13 @@ class PoseFieldModel:
             out[i] += self._direct.field_at_sensors(poses)
         return out
 
+    @staticmethod
+    def _pose_keys(conn: I64, R_n_v: F64) -> list[bytes]:
+        """Per array: its table index (8 bytes) then its pose ``R_n_v`` (72 bytes)."""
+        c = np.asarray(conn, dtype=np.int64)
+        r = np.ascontiguousarray(R_n_v, dtype=np.float64).reshape(len(c), 9)
+        return [a.tobytes() + b.tobytes() for a, b in zip(c, r, strict=True)]
+
     def field_of_arrays(self, conn: I64, node: I64, R_n_v: F64, gap: F64, be_n: F64) -> F64:
         """The vectorised kernel: field ``(n, 42, 3)`` (T, node frames) of ``k`` arrays.
 
@@ -356,15 +271,21 @@ class PoseFieldModel:
             return out
         v = np.einsum("kji,mj->kmi", R_n_v, sites)  # sensor directions in the array frames
         gi, gw = gap_axis(self._gaps, gap, cubic=True)
-        rep = np.repeat(np.arange(k), 42)
-        base = conn[rep] * self._rows["field"]
-        b = interpolate(
-            self._flat["field"], base, mg.field, v.reshape(-1, 3), gi[rep], gw[rep], True
-        ).reshape(k, 42, 3)
+        keys = self._pose_keys(conn, R_n_v) if self.gap_cache else None
+        if keys is not None:
+            b = self.caches["field"].lookup(
+                self._flat["field"], mg.field, True, keys, conn * self._rows["field"], v, gi, gw
+            )
+        else:
+            rep = np.repeat(np.arange(k), 42)
+            base = conn[rep] * self._rows["field"]
+            b = interpolate(
+                self._flat["field"], base, mg.field, v.reshape(-1, 3), gi[rep], gw[rep], True
+            ).reshape(k, 42, 3)
         s = (1.0 + np.clip(gap, 0.0, self.gap_max) / self.spec.sensor_depth) ** 3
         b /= s[:, None, None]
         if self.interaction:
-            b += self._interaction(conn, node, R_n_v, gap, be_n, v, gi, gw)
+            b += self._interaction(conn, node, R_n_v, gap, be_n, v, gi, gw, keys)
         bn = np.einsum("kij,kmj->kmi", R_n_v, b)
         np.add.at(out, node, bn)
         return out
@@ -379,9 +300,11 @@ class PoseFieldModel:
         v: F64,
         gi: I64,
         gw: F64,
+        keys: list[bytes] | None = None,
     ) -> F64:
         """First-order interaction through the saturation ``(k, 42, 3)`` (T, array frames):
-        each array's patch response to the other arrays' and the earth's ``(d, D)``."""
+        each array's patch response to the other arrays' and the earth's ``(d, D)``; ``keys``:
+        the arrays' pose keys (:meth:`_pose_keys`) to use the gap-node caches with."""
         k, mg = len(conn), self.mgrid
         if self._inter is None:  # interaction switched on after the connectors were loaded
             self._load_patch_response()
@@ -395,9 +318,18 @@ class PoseFieldModel:
         if len(a_i):
             vj = np.einsum("pji,pmj->pmi", R[a_j], st[a_i]).reshape(-1, 3)  # in j's frame
             lgi, lgw = gap_axis(self._gaps, gap[a_j], cubic=False)
-            rep = np.repeat(np.arange(len(a_j)), m)
-            base = conn[a_j][rep] * self._rows["load"]
-            vals = interpolate(self._flat["load"], base, mg.load, vj, lgi[rep], lgw[rep], False)
+            if keys is not None:  # a pair's key: j's table and pose, then i's pose
+                pk = [
+                    keys[j] + keys[i][8:] for i, j in zip(a_i.tolist(), a_j.tolist(), strict=True)
+                ]
+                vals = self.caches["load"].lookup(
+                    self._flat["load"], mg.load, False, pk, conn[a_j] * self._rows["load"],
+                    vj.reshape(len(a_j), m, 3), lgi, lgw,
+                )  # fmt: skip
+            else:
+                rep = np.repeat(np.arange(len(a_j)), m)
+                base = conn[a_j][rep] * self._rows["load"]
+                vals = interpolate(self._flat["load"], base, mg.load, vj, lgi[rep], lgw[rep], False)
             np.add.at(ext, a_i, vals.reshape(-1, m, 2))
         bn = np.einsum("kmi,ki->km", st, be_n[node])  # the earth's normal field on the patch
         ext[..., 0] += (1.0 - self._t1) * bn
@@ -416,10 +348,16 @@ class PoseFieldModel:
         if len(use) == 0:
             return out
         assert self._inter is not None
-        rep = np.repeat(use, 42)
-        base = np.zeros(len(rep), dtype=np.int64)  # one shared table
-        vv = v[use].reshape(-1, 3)
-        g = interpolate(self._inter, base, mg.interaction, vv, gi[rep], gw[rep], False)
+        if keys is not None:  # one shared table: the pose alone is the key
+            g = self.caches["interaction"].lookup(
+                self._inter, mg.interaction, False, [keys[i][8:] for i in use.tolist()],
+                np.zeros(len(use), dtype=np.int64), v[use], gi[use], gw[use],
+            )  # fmt: skip
+        else:
+            rep = np.repeat(use, 42)
+            base = np.zeros(len(rep), dtype=np.int64)  # one shared table
+            vv = v[use].reshape(-1, 3)
+            g = interpolate(self._inter, base, mg.interaction, vv, gi[rep], gw[rep], False)
         g = g.reshape(len(use), 42, 2 * N_MOMENTS, 3)
         out[use] = np.einsum("kiqc,kq->kic", g, coef[use])
         return out

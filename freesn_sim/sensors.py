@@ -192,15 +192,23 @@ class Mpu6050Model:
 
     ``read(omega_body (3,) rad/s, specific_force_body (3,) m/s², dt s) -> (gyro, accel)``; the
     bias walks by ``σ_rw·√dt`` per call; white noise has σ = density·√(min(bandwidth, 1/(2dt))).
+    ``block`` > 1 draws the standard normals ``block`` reads at a time (12 per read): a
+    Generator's stream does not depend on how it is chunked, so the readings are the same —
+    only for an ``rng`` the model owns alone (the swarm's chips), since it runs ahead.
     """
 
-    def __init__(self, rng: np.random.Generator, params: SensorParams = DEFAULT_PARAMS) -> None:
+    def __init__(
+        self, rng: np.random.Generator, params: SensorParams = DEFAULT_PARAMS, block: int = 1
+    ) -> None:
         self.rng = rng
         self.params = params
+        self.block = max(1, int(block))
         self.gyro_bias = rng.normal(0.0, params.gyro_bias, 3)
         self.accel_bias = rng.normal(0.0, params.accel_bias, 3)
         self.gyro_lsb = params.gyro_range / 32768.0
         self.accel_lsb = params.accel_range / 32768.0
+        self._z: list[float] = []  # drawn, not yet used standard normals
+        self._zi = 0
 
     def read(
         self, omega_body: ArrayLike, specific_force_body: ArrayLike, dt: float
@@ -213,7 +221,11 @@ class Mpu6050Model:
         # one draw of 12 standard normals: the same numbers, in the same order, as four
         # ``normal(0, σ, 3)`` calls (gyro walk, accel walk, gyro noise, accel noise); scalar
         # arithmetic below (same IEEE operations as the array form, ≈3× faster on 3-vectors)
-        z = self.rng.standard_normal(12).tolist()
+        i = self._zi
+        if i + 12 > len(self._z):
+            self._z, i = self.rng.standard_normal(12 * self.block).tolist(), 0
+        z = self._z[i : i + 12]
+        self._zi = i + 12
         s_gw, s_aw = p.gyro_bias_rw * sq, p.accel_bias_rw * sq
         s_gn, s_an = p.gyro_noise_density * bw, p.accel_noise_density * bw
         gb = [b + s_gw * e for b, e in zip(self.gyro_bias.tolist(), z[0:3], strict=True)]

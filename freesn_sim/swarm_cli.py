@@ -45,6 +45,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="do not play the scenario's [[motions]] once identified (start configuration only)",
     )
     p.add_argument(
+        "--calibrate-imu",
+        action="store_true",
+        help="calibrate every module's IMU before the run (freesn calibrate imu's six positions "
+        "on a twin of its chip); default: raw MPU6050s",
+    )
+    p.add_argument(
         "--world",
         choices=("kinematic", "physics"),
         default="kinematic",
@@ -148,6 +154,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         motions=not args.no_motions,
         behaviour=args.behaviour,
+        calibrate_imu=args.calibrate_imu,
     )
     hint = StatusHint(args.status_key) if args.realtime else None
     opts.on_coordinator = hint

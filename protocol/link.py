@@ -39,7 +39,7 @@ while the application has not acked yet).
 from __future__ import annotations
 
 import heapq
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
 
 from .codec import decode_payload, encode_signed, parse_frame
@@ -149,6 +149,12 @@ class Link:
         self._hb_targets: dict[ModuleId, Addr | None] = {}
         self._hb_deadline = now
         self._live_deadline: float | None = None  # <= the earliest alive peer's timeout
+        self._lag = 0.0  # see receive_lag
+        #: where the lag comes from when the liveness deadline is checked, ``lag_source(now)``
+        #: (the shell's transport, e.g. ``UdpTransport.receive_lag``): fresh at that moment,
+        #: not as last set (the timer can run before the shell's next update, right after a
+        #: stall); ``None``: :attr:`receive_lag` as set
+        self.lag_source: Callable[[float], float] | None = None
         # retransmission deadlines (deadline, seq, command key), a heap; an entry whose
         # command was acked or re-armed since is stale and skipped (O(log n) per command)
         self._rt_heap: list[tuple[float, int, tuple[ModuleId, int]]] = []
@@ -283,6 +289,21 @@ class Link:
         p = self._pending.get(entry[2])
         return p is not None and p.deadline == entry[0]
 
+    @property
+    def receive_lag(self) -> float:
+        """How far (s) the receiver is behind its transport: datagrams waiting unread (the shell
+        sets it, e.g. from :meth:`protocol.transport.UdpTransport.receive_lag`).  A peer times
+        out only when silent for ``peer_timeout_s`` on the clock of the arrivals read,
+        ``now - receive_lag``, so a peer whose datagrams wait unread stays alive."""
+        return self._lag
+
+    @receive_lag.setter
+    def receive_lag(self, lag: float) -> None:
+        lag = max(0.0, float(lag))
+        if self._live_deadline is not None:  # the deadline moves with the lag
+            self._live_deadline += lag - self._lag
+        self._lag = lag
+
     def next_timer(self) -> float | None:
         """The earliest armed deadline, or ``None``; call :meth:`handle_timer` when it passed.
 
@@ -327,13 +348,16 @@ class Link:
             self._arm_retransmit(p)
         if self._live_deadline is not None and now >= self._live_deadline:
             oldest: float | None = None
+            if self.lag_source is not None:
+                self.receive_lag = self.lag_source(now)
+            lag = self._lag
             for peer in self._peers.values():
                 if not peer.alive:
                     continue
                 # the same expression as the deadline below: ``now - last_seen >= timeout``
                 # can be False while ``last_seen + timeout <= now`` (rounding), which would
                 # re-arm the timer at ``now`` forever
-                if now >= peer.last_seen + cfg.peer_timeout_s:
+                if now >= peer.last_seen + cfg.peer_timeout_s + lag:
                     peer.alive = False
                     self.stats.peers_down += 1
                     events.append(PeerDown(peer.module, peer.last_seen))
@@ -341,7 +365,7 @@ class Link:
                     oldest = peer.last_seen
             # a lower bound of the next timeout: later datagrams only push real deadlines out,
             # so next_timer() stays O(1) per datagram instead of a scan of every peer
-            self._live_deadline = None if oldest is None else oldest + cfg.peer_timeout_s
+            self._live_deadline = None if oldest is None else oldest + cfg.peer_timeout_s + lag
         return events
 
     # ------------------------------------------------------------------ receiving

@@ -270,6 +270,23 @@ class StrutReport(Message):
         doc="command ids of the last VehicleTarget / MagnetHeight carried out (target reached, "
         "lifter at the height), most recent last, each repeated for 5 s",
     )
+    q_h_s_cov: tuple[float, float, float, float, float, float] = floats(
+        6,
+        lim=10.0,
+        unit="rad²",
+        default=(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        added=True,
+        doc="covariance of the `q_h_s` error as a rotation vector ε in H_ref (q̂ = exp(ε) ⊗ q), "
+        "upper triangle xx, xy, xz, yy, yz, zz; all zero = not given",
+    )
+    yaw_var: float | None = opt_f32(
+        0.0,
+        100.0,
+        unit="rad²",
+        default=None,
+        added=True,
+        doc="variance of `yaw_diff`; nil = not given",
+    )
 
 
 # --------------------------------------------------------------------------- identification

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import errno
 import json
 import socket
 import threading
@@ -114,9 +115,19 @@ class ZenohTransport:
         return c
 
     def _acquire(self) -> Any:
+        """The shared session (opened by the first user); ``ConnectionError`` naming the
+        locators when Zenoh cannot open it (a router that does not answer, say)."""
         with self._lock:
             if self._session is None:
-                self._session = zenoh.open(self.config())
+                try:
+                    self._session = zenoh.open(self.config())
+                except Exception as exc:  # zenoh.ZError
+                    where = ", ".join(self.connect or self.listen) or "no locators"
+                    text = str(exc).split("  at ")[0].rstrip(". ")
+                    raise ConnectionError(
+                        errno.ECONNREFUSED,
+                        f"cannot open the Zenoh session ({self.mode} mode, {where}): {text}",
+                    ) from None
             self._users += 1
             return self._session
 

@@ -46,7 +46,7 @@ def test_simplified_gradient_matches_eq12_numerically(rng: np.random.Generator) 
             d[i] = h
             num[i] = (_objective(q + d, a, z) - _objective(q - d, a, z)) / (2 * h)
         dt = 1e-6
-        f = StrutFilter(gain=1.0, q0=q, vertical_threshold=0.0)
+        f = StrutFilter(gain=1.0, q0=q, vertical_threshold=0.0, correction="paper")
         f.update([0.0, 0.0, 0.0], a, (0.0, 0.0), (1.0, 0.0, 0.0, 0.0), [0.0] * 3, z, dt)
         assert f.q is not None
         expected = -num / np.linalg.norm(num)
@@ -55,14 +55,15 @@ def test_simplified_gradient_matches_eq12_numerically(rng: np.random.Generator) 
         assert np.allclose(got, expected, atol=1e-4), (got, expected)
 
 
-def test_converges_from_90_degrees_static(rng: np.random.Generator) -> None:
+@pytest.mark.parametrize("correction", ["paper", "heading"])
+def test_converges_from_90_degrees_static(rng: np.random.Generator, correction: str) -> None:
     for _ in range(4):
         qt = quat.random(1, rng)[0]
         zh = quat.rotate(qt, [0.0, 0.0, 1.0])
         if abs(zh[2]) > 0.95:
             continue
         err = quat.from_axis_angle(rng.normal(size=3), math.pi / 2)
-        f = StrutFilter(gain=0.1, q0=quat.mul(err, qt))
+        f = StrutFilter(gain=0.1, q0=quat.mul(err, qt), correction=correction, heading_gain=5.0)
         acc = quat.rotate(quat.conj(qt), [0.0, 0.0, G])
         for _ in range(6000):
             e = f.update([0.0] * 3, acc, (0.0, 0.0), (1.0, 0.0, 0.0, 0.0), [0.0] * 3, zh, 0.005)
@@ -99,13 +100,18 @@ def _drive(
 
 
 @pytest.mark.slow
-def test_converges_from_90_degrees_while_driving() -> None:
+@pytest.mark.parametrize("correction", ["paper", "heading"])
+def test_converges_from_90_degrees_while_driving(correction: str) -> None:
     q_e_n = quat.from_axis_angle([1.0, 0.2, 0.0], math.radians(5.0))
     plant = KinematicPlant(q_e_n, [(quat.normalize([0.5, 0.2, 0.8]), 0.4)])
     err = quat.from_axis_angle([0.3, -1.0, 0.2], math.pi / 2)
-    f = StrutFilter(gain=0.1, q0=quat.mul(err, plant.q_h_s(0)))
+    f = StrutFilter(
+        gain=0.1, q0=quat.mul(err, plant.q_h_s(0)), correction=correction, heading_gain=5.0
+    )
     segs = [(4.0, 0.05, 0.0), (3.0, 0.0, 0.3), (4.0, 0.05, 0.05), (3.0, 0.0, -0.2)] * 2
-    segs += [(5.0, 0.0, 0.0)]
+    # from 90° the heading correction converges slower (its yaw step waits for gravity's tilt:
+    # ≈20 s at β = 0.1 rad/s against ≈6 s for Eq. 12): it gets 5 s more standing still
+    segs += [(5.0, 0.0, 0.0)] * (1 if correction == "paper" else 2)
     res = _drive(plant, f, segs, 0.005, z_every=2)
     assert res[5][0] > 80.0
     assert max(e for e, _ in res[-1000:]) <= 0.1
@@ -208,7 +214,8 @@ def test_bad_samples_rejected_and_reference_change_reinitialises() -> None:
     assert math.degrees(float(quat.geodesic_angle(np.array(e.q_h_s), qt))) < 1e-6
 
 
-def test_bad_magnetic_sample_gives_a_gyro_only_step() -> None:
+@pytest.mark.parametrize("correction", ["paper", "heading"])
+def test_bad_magnetic_sample_gives_a_gyro_only_step(correction: str) -> None:
     """A NaN or non-unit z_meas_h drops only the f_z correction: the step integrates the gyro /
     odometry and steps on gravity exactly as a step without localisation, status GYRO_ONLY."""
     qt = quat.from_axis_angle([1.0, 0.0, 0.0], 0.6)
@@ -219,7 +226,10 @@ def test_bad_magnetic_sample_gives_a_gyro_only_step() -> None:
         "q_h_n": (1.0, 0.0, 0.0, 0.0), "gyro_n": [0.0] * 3, "dt": 0.01,
     }  # fmt: skip
     for bad in [(math.nan, 0.0, 1.0), (0.0, 0.0, 3.0), (math.inf, 0.0, 0.0)]:
-        f, ref = StrutFilter(q0=qt, z_timeout=10.0), StrutFilter(q0=qt, z_timeout=10.0)
+        # β = 0: the "turned" check below sees the gyro integral alone (the gravity step, every
+        # IMU step in the heading correction, is covered by the equality with ``ref``)
+        kw = {"q0": qt, "z_timeout": 10.0, "correction": correction, "gain": 0.0}
+        f, ref = StrutFilter(**kw), StrutFilter(**kw)  # type: ignore[arg-type]
         f.update(z_h=zh, **args)  # type: ignore[arg-type]
         ref.update(z_h=zh, **args)  # type: ignore[arg-type]
         q_before = f.q

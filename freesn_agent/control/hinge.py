@@ -25,6 +25,12 @@ and their wheel speeds from Eq. 26 give the rigid turn, and ``u`` is constant in
    target, both projected on the plane normal to ``u``) at ``rate``, for ``|α| / rate``;
 3. repeat from 1 after each burst has settled, until ``|α| < tol``; more than ``max_rounds``
    bursts fail the turn.  With an ``angle`` in place of a target the turn is one open-loop burst.
+   A last correction whose share about ``x_V`` (``|α · u·x_V|``) is under ``tol`` turns without
+   re-aligning.
+
+:class:`HingeGang` runs the hinge turns of one behaviour step together — struts that carry one
+body about one hinge turn at once on the mean of their estimates, instead of fighting over the
+body on their own (differently biased) estimates.
 
 Section and equation numbers refer to Tu & Lam, "Configuration Identification for a Freeform
 Modular Self-reconfigurable Robot – FreeSN".  Angles rad, rates rad/s, times s.
@@ -44,7 +50,7 @@ from .kinematics import body_to_wheel
 
 Vec3 = tuple[float, float, float]
 
-__all__ = ["HingeGains", "HingePhase", "HingeTurn", "WheelBurst", "hinge_errors"]
+__all__ = ["HingeGains", "HingeGang", "HingePhase", "HingeTurn", "WheelBurst", "hinge_errors"]
 
 
 class HingePhase(enum.Enum):
@@ -175,46 +181,188 @@ class HingeTurn:
         k = min(1.0, self.spec.wheel_speed_max / m) if m > 0.0 else 1.0
         return wl * k, wr * k, k
 
-    def poll(self, now: float, q_h_s: VecLike) -> list[WheelBurst]:
-        """Look at ``q_h_s`` (when the last burst has settled) and start the next burst."""
-        g = self.gains
-        if self.done or now < self._busy_until:
-            return []
+    def look(self, q_h_s: VecLike) -> tuple[float, float, Vec3]:
+        """``(heading_error, remaining, body)`` at ``q_h_s`` (:func:`hinge_errors`; an open-loop
+        turn's remaining is the angle no burst has turned yet); kept in :attr:`heading_error` /
+        :attr:`remaining`."""
         e, alpha, body = hinge_errors(q_h_s, self.side, self.axis, self.target)
-        if self.angle is not None:  # open loop: the angle left is what no burst has turned yet
+        if self.angle is not None:
             alpha = self.angle
         self.heading_error, self.remaining = e, alpha
-        if abs(alpha) < g.tol:
-            self.phase = HingePhase.DONE
-            return []
-        if self.rounds >= g.max_rounds:
-            self.phase = HingePhase.FAILED
-            self.failure = (
-                f"hinge turn {math.degrees(alpha):.2f} deg short after {self.rounds} bursts "
-                f"(heading {math.degrees(e):.2f} deg off)"
-            )
-            return []
-        self.rounds += 1
+        return e, alpha, body
+
+    def needs_align(self, body: Vec3, alpha: float = math.inf) -> bool:
+        """Whether the turn's share about ``x_V`` (``u·x_V``, ≤ sin of the strut–hinge angle: a
+        strut along the hinge turns by steering whatever its heading) is over the heading
+        tolerance (the wider one once aligned: an estimated ``q_h_s`` does not settle finer) —
+        unless what a turn by ``alpha`` (rad) would put about ``x_V``, ``|alpha · u·x_V|``, is
+        under the completion tolerance anyway (a last small correction needs no alignment)."""
+        g = self.gains
         tol_e = g.heading_tol_aligned if self._aligned else g.heading_tol
-        # what matters is the turn's share about x_V, u·x_V (≤ sin of the strut–hinge angle:
-        # a strut along the hinge turns by steering whatever its heading)
-        if abs(body[0]) > math.sin(tol_e):  # 1. align: spin the strut about its own axis
-            self._aligned = True
-            self.phase = HingePhase.ALIGN
-            ws = math.copysign(g.steer_rate, e)
-            wl, wr, k = self._limit(*body_to_wheel(0.0, ws, self.spec))
-            dur = abs(e) / (g.steer_rate * k)
-            out = [WheelBurst(self.side, wl, wr, dur)]
-            if self.other_attached:  # the far vehicle steers the same spin: −ω_s in its V
-                out.append(WheelBurst(self.side.other, wr, wl, dur))
-            self._busy_until = now + dur + g.settle_s
-            return out
-        # 2. the rigid turn: ω u in V (Eq. 7 components), wheel speeds by Eq. 26
+        return abs(body[0]) > math.sin(tol_e) and abs(alpha * body[0]) >= g.tol
+
+    def align(self, now: float, e: float) -> list[WheelBurst]:
+        """1. steer in place by ``e`` (rad): spin the strut about its own axis (both vehicles
+        when the other side is attached, the far one by ``−ω_s`` in its V)."""
+        g = self.gains
+        self._aligned = True
+        self.phase = HingePhase.ALIGN
+        ws = math.copysign(g.steer_rate, e)
+        wl, wr, k = self._limit(*body_to_wheel(0.0, ws, self.spec))
+        dur = abs(e) / (g.steer_rate * k)
+        out = [WheelBurst(self.side, wl, wr, dur)]
+        if self.other_attached:
+            out.append(WheelBurst(self.side.other, wr, wl, dur))
+        self._busy_until = now + dur + g.settle_s
+        return out
+
+    def turn_speeds(self, alpha: float, body: Vec3) -> tuple[float, float, float]:
+        """Wheel speeds (rad/s) of the rigid turn towards the signed angle ``alpha`` (rad) at
+        ``rate``: ``ω u`` in V (Eq. 7 components), by Eq. 26; and the scale ``k`` ≤ 1 that keeps
+        them under the rated speed (the turn then runs at ``k · rate``)."""
+        w = math.copysign(self.gains.rate, alpha)
+        return self._limit(*body_to_wheel(w * body[1], w * body[2], self.spec))
+
+    def turn(
+        self, now: float, alpha: float, body: Vec3, scale: float | None = None
+    ) -> list[WheelBurst]:
+        """2. the rigid turn by ``alpha`` (rad): one burst at ``scale · rate`` (default the
+        largest scale under the rated wheel speed), for ``|alpha| / (scale · rate)``."""
+        g = self.gains
         self.phase = HingePhase.TURN
-        w = math.copysign(g.rate, alpha)
-        wl, wr, k = self._limit(*body_to_wheel(w * body[1], w * body[2], self.spec))
+        wl, wr, k = self.turn_speeds(alpha, body)
+        if scale is not None:
+            wl, wr, k = wl * scale / k, wr * scale / k, scale
         dur = abs(alpha) / (g.rate * k)
         self._busy_until = now + dur + g.settle_s
         if self.angle is not None:
             self.angle = 0.0
         return [WheelBurst(self.side, wl, wr, dur)]
+
+    def fail(self, alpha: float, e: float) -> None:
+        """Give up after :attr:`rounds` bursts (``alpha``, ``e``: the last look, rad)."""
+        self.phase = HingePhase.FAILED
+        self.failure = (
+            f"hinge turn {math.degrees(alpha):.2f} deg short after {self.rounds} bursts "
+            f"(heading {math.degrees(e):.2f} deg off)"
+        )
+
+    def poll(self, now: float, q_h_s: VecLike) -> list[WheelBurst]:
+        """Look at ``q_h_s`` (when the last burst has settled) and start the next burst."""
+        g = self.gains
+        if self.done or now < self._busy_until:
+            return []
+        e, alpha, body = self.look(q_h_s)
+        if abs(alpha) < g.tol:
+            self.phase = HingePhase.DONE
+            return []
+        if self.rounds >= g.max_rounds:
+            self.fail(alpha, e)
+            return []
+        self.rounds += 1
+        if self.needs_align(body, alpha):
+            return self.align(now, e)
+        return self.turn(now, alpha, body)
+
+    @property
+    def busy_until(self) -> float:
+        """End of the last burst plus its settling time (s)."""
+        return self._busy_until
+
+
+class HingeGang:
+    """The hinge turns of one behaviour step, run as one motion of the structure.
+
+    Hinge tasks of one step move one body: in Fig. 18 ``s5`` on ``b`` and ``s6`` on ``c`` both
+    carry the apex node ``d`` about the edge ``b–c``; in Fig. 17 every foot of the vehicle
+    turns about its rolling axis.  Run one by one on each strut's *own* estimate, they fight:
+    the struts' estimates differ by their errors (1–3° here), the first to see its target
+    stops its wheels and holds the body, and the other's bursts then stall against it (the
+    failure this class removes).  So a gang
+
+    * aligns each member that needs it on its own (an alignment spins a strut about its own
+      axis and moves no node, so it is free to run alone) and turns no one meanwhile;
+    * then turns *all* members at once, at one angular rate (the smallest rated-speed scale of
+      the members), for one duration: members whose far side holds the same node turn the same
+      rigid body, so they share one remaining angle, the mean of their estimates (the turn's
+      best estimate: independent errors average down by √n); an open-loop member turns its
+      own angle;
+    * is done when every shared remaining angle is under ``tol``, failed after ``max_rounds``
+      bursts (alignments and turns, counted once for the gang).
+
+    ``bodies[k]``: a key naming the body member ``k`` turns (the node its far side holds; None:
+    its own).  :meth:`poll` takes every member's ``q_h_s`` (same order) and returns the bursts
+    to start now, each with its member's index."""
+
+    def __init__(self, turns: list[HingeTurn], bodies: list[int | None] | None = None) -> None:
+        if not turns:
+            raise ValueError("a gang needs a turn")
+        self.turns = turns
+        self.bodies = list(bodies) if bodies is not None else [None] * len(turns)
+        if len(self.bodies) != len(turns):
+            raise ValueError("one body key per turn")
+        self.gains = turns[0].gains
+        self.phase = HingePhase.ALIGN
+        self.rounds = 0
+        self.failure = ""
+        self._busy_until = -math.inf
+
+    @property
+    def done(self) -> bool:
+        return self.phase in (HingePhase.DONE, HingePhase.FAILED)
+
+    @property
+    def busy_until(self) -> float:
+        return self._busy_until
+
+    def shared_remaining(self, alphas: list[float]) -> list[float]:
+        """Each member's remaining angle (rad) for this look: the mean over the closed-loop
+        members turning the same body, an open-loop member's own."""
+        out = list(alphas)
+        groups: dict[int, list[int]] = {}
+        for k, (t, b) in enumerate(zip(self.turns, self.bodies, strict=True)):
+            if b is not None and t.angle is None:
+                groups.setdefault(b, []).append(k)
+        for ks in groups.values():
+            m = sum(alphas[k] for k in ks) / len(ks)
+            for k in ks:
+                out[k] = m
+        return out
+
+    def poll(self, now: float, qs: list[VecLike]) -> list[tuple[int, WheelBurst]]:
+        """Look at every member's ``q_h_s`` (when the last burst settled), start the next bursts
+        (``(member index, burst)``)."""
+        g = self.gains
+        if self.done or now < self._busy_until:
+            return []
+        looks = [t.look(q) for t, q in zip(self.turns, qs, strict=True)]
+        alphas = self.shared_remaining([a for _e, a, _b in looks])
+        for t, a in zip(self.turns, alphas, strict=True):
+            t.remaining = a
+        todo = [k for k, a in enumerate(alphas) if abs(a) >= g.tol]
+        if not todo:
+            self.phase = HingePhase.DONE
+            for t in self.turns:
+                t.phase = HingePhase.DONE
+            return []
+        if self.rounds >= g.max_rounds:
+            k = max(todo, key=lambda j: abs(alphas[j]))
+            t = self.turns[k]
+            t.rounds = self.rounds
+            t.fail(alphas[k], looks[k][0])
+            self.phase, self.failure = HingePhase.FAILED, t.failure
+            return []
+        self.rounds += 1
+        out: list[tuple[int, WheelBurst]] = []
+        align = [k for k in todo if self.turns[k].needs_align(looks[k][2], alphas[k])]
+        if align:
+            self.phase = HingePhase.ALIGN
+            for k in align:
+                out += [(k, b) for b in self.turns[k].align(now, looks[k][0])]
+        else:
+            self.phase = HingePhase.TURN
+            scale = min(self.turns[k].turn_speeds(alphas[k], looks[k][2])[2] for k in todo)
+            for k in todo:
+                out += [(k, b) for b in self.turns[k].turn(now, alphas[k], looks[k][2], scale)]
+        self._busy_until = max(self.turns[k].busy_until for k in (align or todo))
+        return out

@@ -9,6 +9,7 @@ from __future__ import annotations
 from .common import Status
 from .node import NodeEstimate, NodeFilter, tilt_quat
 from .strut import (
+    Correction,
     OmegaSource,
     StrutEstimate,
     StrutFilter,
@@ -19,6 +20,7 @@ from .strut import (
 from .yaw import YawEstimate, YawFilter, yaw_measurement, yaw_rate_input
 
 __all__ = [
+    "Correction",
     "NodeEstimate",
     "NodeFilter",
     "OmegaSource",

@@ -1,4 +1,5 @@
-"""Gyro bias estimated whenever the module is at rest (:class:`RestGyroBias`).
+"""Gyro bias estimated whenever the module is at rest (:class:`RestGyroBias`); accelerometer bias
+from gravity's known norm (:class:`AccelNormBias`).
 
 The filters of Sec. IV-B integrate the gyro; a residual MEMS bias (MPU6050 zero-rate offset after
 the power-on calibration: a few tenths of °/s) then drifts every estimate that the correction
@@ -101,5 +102,90 @@ class RestGyroBias:
         self._n += dt
         w = dt / min(self.tau, self._n)  # running mean, then exponential forgetting
         self.bias = (bx + w * rx, by + w * ry, bz + w * rz)
+        self.samples += 1
+        return self.bias
+
+
+class AccelNormBias:
+    """Online accelerometer bias (m/s², module frame) from gravity's known norm.
+
+    Whenever the module moves slowly its accelerometer reads ``a = R g_up + b + noise`` with
+    ``‖R g_up‖ = g``: the bias is what makes ``‖a − b‖ = g`` hold in every orientation (the sphere
+    fit of magnetometer hard-iron calibration, with the radius known).  Components of ``b`` along
+    the directions gravity visits are observable, so a strut driving over its node (the vertical
+    in S moves) or a tilting node learns its bias; a module that never turns learns only the
+    component along its vertical, which does not move its tilt.  A three-state extended Kalman
+    filter with a random-walk bias: measurement ``h(b) = ‖a − b‖ = g``, Jacobian ``−(a−b)ᵀ/‖a−b‖``,
+    variance ``sigma²``; one scalar update per accepted sample (≈60 flops).
+
+    ``sigma`` (m/s²): 1σ of the norm per sample (noise and the slow vehicles' accelerations);
+    ``walk`` (m/s²/√s): bias random walk; ``b0_sigma`` (m/s²): prior 1σ per axis (the drift
+    after the six-position calibration); ``gate`` (m/s²): samples with ``|‖a−b‖ − g|`` above it
+    are moving (not used); ``gyro_max`` (rad/s): faster rotation is not used either.
+    """
+
+    __slots__ = ("_p", "bias", "g", "gate", "gyro_max", "samples", "sigma", "walk")
+
+    def __init__(
+        self,
+        sigma: float = 0.03,
+        walk: float = 1e-4,
+        b0_sigma: float = 0.05,
+        gate: float = 0.15,
+        gyro_max: float = 0.5,
+        g: float = 9.80665,
+    ) -> None:
+        if not (sigma > 0.0 and walk >= 0.0 and b0_sigma > 0.0 and gate > 0.0 and g > 0.0):
+            raise ValueError("sigma, b0_sigma, gate and g must be > 0 and walk ≥ 0")
+        self.sigma, self.walk, self.gate, self.gyro_max, self.g = sigma, walk, gate, gyro_max, g
+        v = b0_sigma * b0_sigma
+        # P (3×3, symmetric) row-major as a flat list
+        self._p = [v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v]
+        self.bias = (0.0, 0.0, 0.0)
+        #: samples that updated the bias
+        self.samples = 0
+
+    @property
+    def sigma_bias(self) -> tuple[float, float, float]:
+        """1σ (m/s²) of each bias component now (square roots of P's diagonal)."""
+        p = self._p
+        return math.sqrt(p[0]), math.sqrt(p[4]), math.sqrt(p[8])
+
+    def update(self, dt: float, gyro: VecLike, accel: VecLike) -> tuple[float, float, float]:
+        """One IMU sample (``dt`` s, gyro rad/s, accel m/s², module frame); returns the bias."""
+        gx, gy, gz = (float(c) for c in gyro)
+        ax, ay, az = (float(c) for c in accel)
+        if not (finite(gx, gy, gz, ax, ay, az, dt) and dt > 0.0):
+            return self.bias
+        p = self._p
+        q = self.walk * self.walk * dt  # random walk: P += Q
+        p[0] += q
+        p[4] += q
+        p[8] += q
+        if gx * gx + gy * gy + gz * gz > self.gyro_max * self.gyro_max:
+            return self.bias
+        bx, by, bz = self.bias
+        vx, vy, vz = ax - bx, ay - by, az - bz
+        r = math.sqrt(vx * vx + vy * vy + vz * vz)
+        nu = self.g - r  # innovation of h(b) = ‖a − b‖
+        if not r > 0.0 or abs(nu) > self.gate:
+            return self.bias
+        hx, hy, hz = -vx / r, -vy / r, -vz / r  # H = ∂‖a − b‖/∂b
+        px = p[0] * hx + p[1] * hy + p[2] * hz  # P Hᵀ
+        py = p[3] * hx + p[4] * hy + p[5] * hz
+        pz = p[6] * hx + p[7] * hy + p[8] * hz
+        s = hx * px + hy * py + hz * pz + self.sigma * self.sigma
+        kx, ky, kz = px / s, py / s, pz / s
+        self.bias = (bx + kx * nu, by + ky * nu, bz + kz * nu)
+        # P ← P − K (H P) = P − K (P Hᵀ)ᵀ  (P symmetric)
+        p[0] -= kx * px
+        p[1] -= kx * py
+        p[2] -= kx * pz
+        p[3] -= ky * px
+        p[4] -= ky * py
+        p[5] -= ky * pz
+        p[6] -= kz * px
+        p[7] -= kz * py
+        p[8] -= kz * pz
         self.samples += 1
         return self.bias

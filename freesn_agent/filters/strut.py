@@ -22,6 +22,18 @@ weighted by the time since the previous one (so the correction rate stays β); b
 filter integrates only.  (Correcting with gravity alone on the samples in between would let
 Madgwick's fixed-size normalised steps on ``f_g`` outweigh ``f_z`` by the rate ratio.)
 
+Two corrections (``correction``):
+
+* ``Correction.PAPER`` — the paper's Eq. 12: one normalised gradient step on ``f_g`` and ``f_z``
+  together, so the localisation error pulls the tilt as well as the heading;
+* ``Correction.HEADING`` (default) — the accelerometer owns the tilt (Eq. 27/29 alone, every IMU
+  step, rate β) and the localisation vector corrects only what gravity cannot: the rotation about
+  H's vertical (the yaw component of Eq. 28's gradient, as VQF treats its magnetometer).  The
+  step is ``Δψ = k_ψ·t_c·h_e·h_m·δ`` (δ the azimuth difference of the estimated and measured strut
+  axes projected on the horizontal plane, ``h_e``, ``h_m`` their horizontal norms, ``t_c`` the
+  time weight below): the gradient of ``½‖f_z‖²`` along the yaw for small δ, so it fades as the
+  axis nears vertical, where the azimuth carries no information.
+
 Near-vertical strut axis: when ``z_meas_h`` is within ``vertical_threshold`` of ±vertical, ``f_z``
 and ``f_g`` constrain the same direction and the yaw is unobservable — the filter degrades to a
 6-axis (gyro + gravity) filter, as the paper warns; the estimate reports ``Status.DEGRADED_6AXIS``.
@@ -42,6 +54,15 @@ from .node import ACCEL_RANGE, GYRO_RANGE
 
 Quat = tuple[float, float, float, float]
 Vec3 = tuple[float, float, float]
+
+
+class Correction(enum.Enum):
+    """How the localisation vector corrects the strut filter (module docstring)."""
+
+    #: Eq. 12: ``f_g`` and ``f_z`` stacked in one normalised gradient step (the paper)
+    PAPER = "paper"
+    #: tilt from gravity (Eq. 27/29) only, the localisation vector (Eq. 28) corrects the heading
+    HEADING = "heading"
 
 
 class OmegaSource(enum.IntEnum):
@@ -164,6 +185,12 @@ class StrutFilter:
         alone every step (``Status.DEGRADED_6AXIS``).
     max_correction_dt:
         Cap (s) on the time weight a single localisation sample's correction carries.
+    correction:
+        :class:`Correction` (or its value): ``"heading"`` (default) or the paper's ``"paper"``.
+    heading_gain:
+        ``k_ψ`` (1/s) of the heading correction (``Correction.HEADING`` only): the heading follows
+        the localisation with time constant ≈ 1/(k_ψ·h²) (h: the horizontal norm of the strut
+        axis).
     odometry_memory:
         > 0 estimates the odometry parameters online (:attr:`odometry_scale`, forgetting time in
         s): the forward and steering rows of Eq. 7 are fitted to the gyro relative rate on the
@@ -174,6 +201,8 @@ class StrutFilter:
         "_a2",
         "_cv",
         "_g2",
+        "_heading",
+        "_hw",
         "_kf",
         "_ks",
         "_odo",
@@ -181,6 +210,7 @@ class StrutFilter:
         "_vertical",
         "_w2",
         "gain",
+        "heading_gain",
         "max_correction_dt",
         "max_dt",
         "odometry_memory",
@@ -205,6 +235,8 @@ class StrutFilter:
         z_timeout: float = 0.5,
         max_correction_dt: float = 0.2,
         odometry_memory: float = 0.0,
+        correction: Correction | str = Correction.HEADING,
+        heading_gain: float = 0.5,
     ) -> None:
         if not gain >= 0.0:
             raise ValueError("gain must be >= 0")
@@ -212,7 +244,11 @@ class StrutFilter:
             raise ValueError("odometry_memory must be >= 0")
         if not omega_th > 0.0:
             raise ValueError("omega_th must be > 0")
+        if not heading_gain >= 0.0:
+            raise ValueError("heading_gain must be >= 0")
         self.gain = float(gain)
+        self.heading_gain = float(heading_gain)
+        self._heading = Correction(correction) is Correction.HEADING
         self.omega_th = float(omega_th)
         self.vertical_threshold = float(vertical_threshold)
         self._cv = math.cos(self.vertical_threshold)
@@ -229,11 +265,17 @@ class StrutFilter:
         # Σ of², Σ of·ω_y, Σ os², Σ os·ω_z of the odometry-parameter fit (forgetting)
         self._odo = [0.0, 0.0, 0.0, 0.0]
         self._since = 0.0
+        self._hw = 0.0  # heading information accumulated since the last (re-)initialisation
         self._vertical = False
         self.reference: Side | None = None
         self.q: Quat | None = None
         if q0 is not None:
             self.reset(q0)
+
+    @property
+    def correction(self) -> Correction:
+        """The correction in use (:class:`Correction`)."""
+        return Correction.HEADING if self._heading else Correction.PAPER
 
     def reset(self, q0: VecLike | None = None, reference: Side | None = None) -> None:
         """Set (or with ``None`` forget) the orientation ``q_h_s`` and the reference side."""
@@ -242,6 +284,7 @@ class StrutFilter:
             self.q = None
             return
         self.q = unit_quat(q0)
+        self._hw = math.inf  # a given orientation counts as settled (no running-mean start)
 
     def update(
         self,
@@ -311,6 +354,7 @@ class StrutFilter:
                     Status.UNINITIALISED, side, OmegaSource.GYRO, (0.0, 0.0, 0.0), False
                 )
             self.q = initial_orientation((ax, ay, az), (zx, zy, zz))
+            self._hw = 0.0
             return self._estimate(
                 Status.UNINITIALISED, side, OmegaSource.GYRO, (0.0, 0.0, 0.0), z_h is not None
             )
@@ -359,8 +403,10 @@ class StrutFilter:
         else:
             self._since += dt
             tc = dt if self._since > self.z_timeout else 0.0
-            if tc > 0.0:
+            if self._since > self.z_timeout:
                 status = Status.DEGRADED_6AXIS
+        # HEADING: gravity corrects the tilt every IMU step; PAPER: Eq. 12 on localisation samples
+        tg = dt if self._heading else tc
         n = 1.0 / math.sqrt(ax * ax + ay * ay + az * az)
         # Eq. 27 (f_g) and Eq. 29ᵀ f_g; (ux, uy, uz) is the predicted vertical in S
         f0, f1, f2 = ux - ax * n, uy - ay * n, uz - az * n
@@ -372,14 +418,15 @@ class StrutFilter:
             zn = 1.0 / math.sqrt(zx * zx + zy * zy + zz * zz)
             zx, zy, zz = zx * zn, zy * zn, zz * zn
             self._vertical = abs(zz) > self._cv
-            # Eq. 28 (f_z) and Eq. 30ᵀ f_z, added as in Eq. 12
-            f0 = 2.0 * (x * z + w * y) - zx
-            f1 = 2.0 * (y * z - w * x) - zy
-            f2 = uz - zz
-            g0 += 2.0 * y * f0 - 2.0 * x * f1
-            g1 += 2.0 * z * f0 - 2.0 * w * f1 - 4.0 * x * f2
-            g2 += 2.0 * w * f0 + 2.0 * z * f1 - 4.0 * y * f2
-            g3 += 2.0 * x * f0 + 2.0 * y * f1
+            if not self._heading:
+                # Eq. 28 (f_z) and Eq. 30ᵀ f_z, added as in Eq. 12
+                f0 = 2.0 * (x * z + w * y) - zx
+                f1 = 2.0 * (y * z - w * x) - zy
+                f2 = uz - zz
+                g0 += 2.0 * y * f0 - 2.0 * x * f1
+                g1 += 2.0 * z * f0 - 2.0 * w * f1 - 4.0 * x * f2
+                g2 += 2.0 * w * f0 + 2.0 * z * f1 - 4.0 * y * f2
+                g3 += 2.0 * x * f0 + 2.0 * y * f1
         if self._vertical:
             # the last strut axis measured was near vertical: no yaw information until the next
             status = Status.DEGRADED_6AXIS
@@ -388,17 +435,46 @@ class StrutFilter:
         x += dx * dt
         y += dy * dt
         z += dz * dt
-        if gn > 0.0 and tc > 0.0:
-            b = self.gain * tc / math.sqrt(gn)
+        if gn > 0.0 and tg > 0.0:
+            b = self.gain * tg / math.sqrt(gn)
             w -= b * g0
             x -= b * g1
             y -= b * g2
             z -= b * g3
         n = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
-        self.q = (w * n, x * n, y * n, z * n)
+        w, x, y, z = w * n, x * n, y * n, z * n
+        if self._heading and z_h is not None and not self._vertical:
+            w, x, y, z = self._heading_step(w, x, y, z, zx, zy, tc)
+        self.q = (w, x, y, z)
         if z_bad:
             status = Status.GYRO_ONLY
         return StrutEstimate(self.q, status, side, src, (ox, oy, oz), z_h is not None)
+
+    def _heading_step(
+        self, w: float, x: float, y: float, z: float, mx: float, my: float, tc: float
+    ) -> Quat:
+        """Rotate ``q_h_s`` about H's vertical towards the measured strut axis's azimuth.
+
+        ``(mx, my)``: the horizontal part of ``z_meas_h``; ``tc`` (s) the time weight.  The
+        estimated axis ``H ẑ_S`` is the third column of ``R_h_s`` (as in Eq. 28); the step is
+        ``Δψ = k_ψ·t_c·h_e·h_m·δ`` — for small δ the yaw component of ``−∇½‖f_z‖²`` — applied as
+        ``q ← [cos Δψ/2, 0, 0, sin Δψ/2] ⊗ q``, which leaves the vertical in S (the tilt) as is.
+        """
+        ex = 2.0 * (x * z + w * y)
+        ey = 2.0 * (y * z - w * x)
+        cr = ex * my - ey * mx  # h_e·h_m·sin δ
+        dp = ex * mx + ey * my  # h_e·h_m·cos δ
+        h2 = cr * cr + dp * dp
+        if not h2 > 0.0:
+            return w, x, y, z
+        # information weight h_e·h_m·t_c; a running mean until 1/k_ψ of it was seen (so the first
+        # heading is the average of the first measurements, not the first one), then k_ψ
+        wt = math.sqrt(h2) * tc
+        self._hw += wt
+        k = wt / min(self._hw, 1.0 / self.heading_gain) if self.heading_gain > 0.0 else 0.0
+        a = min(k, 1.0) * math.atan2(cr, dp)
+        c, s = math.cos(0.5 * a), math.sin(0.5 * a)
+        return c * w - s * z, c * x - s * y, c * y + s * x, c * z + s * w
 
     @property
     def odometry_scale(self) -> tuple[float, float]:

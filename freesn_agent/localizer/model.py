@@ -12,7 +12,11 @@ with onnxruntime (one intra-op thread by default); ``"numpy"`` runs the same fil
 (``tests/test_localizer_backends.py``).  onnxruntime is imported only when it is used.
 
 **Refinement** (``refiner=``, :mod:`.refine`): an optional physics stage after NMS that refits each
-detection on a shipped response model and keeps the network's answer when the fit does not hold.
+detection on a shipped response model and keeps the network's answer when the fit does not hold;
+``search=`` (:mod:`.residual`) then looks for arrays the network missed in the field the refined
+arrays leave over; ``strut_tables=`` (:mod:`.strut_tables`) refines an identified strut's array
+with that strut's calibrated table (the node tells the localizer its tracks' identities with
+:meth:`Localizer.identify`).
 
 The model file carries its metadata as JSON in the ONNX ``metadata_props`` under the key
 :data:`META_KEY` (normalisation, grid digest, training-set description, seed, metrics, a sha256 of
@@ -38,6 +42,8 @@ from ..errors import ConfigError
 from ..grid import grid
 from .features import N_FEATURES, Normalisation, check_mask, check_readings, features
 from .postprocess import DEFAULT_MIN_ANGLE, DEFAULT_THRESHOLD, Detections, decode
+
+F64 = NDArray[np.float64]
 
 META_KEY = "freesn_localizer"
 META_FORMAT = 1
@@ -209,6 +215,9 @@ class Localizer:
     threshold: float = DEFAULT_THRESHOLD
     min_angle: float = DEFAULT_MIN_ANGLE
     refiner: Any = None  # a .refine.Refiner, or None: the network's answer as it is
+    search: Any = None  # a .residual.ResidualSearch (needs the refiner), or None
+    strut_tables: Any = None  # a .strut_tables.StrutTables, or None: the refiner's model
+    identities: tuple[Any, ...] = ()  # (p_n (3,), strut_id, side) of identified tracks
 
     @classmethod
     def load(
@@ -220,6 +229,8 @@ class Localizer:
         check_sidecar: bool = True,
         backend: str = "auto",
         refiner: Any = None,
+        search: Any = None,
+        strut_tables: Any = None,
     ) -> Localizer:
         """Load ``path`` (default: the shipped model) on ``backend`` with ``threads`` threads.
 
@@ -261,6 +272,8 @@ class Localizer:
             threshold=threshold,
             min_angle=float(np.deg2rad(min_angle_deg)),
             refiner=refiner,
+            search=search,
+            strut_tables=strut_tables,
         )
 
     @property
@@ -284,9 +297,29 @@ class Localizer:
         m = check_mask(dead_mask, 1)
         x, alive = features(r, m, self.norm)
         det = decode(self.engine.run(x)[0], self.threshold, self.min_angle)
-        if self.refiner is not None and len(det):
-            det = self.refiner.refine(r[0], alive[0], det)
-        return det
+        return self._refine(r[0], alive[0], det)
+
+    def detect(self, readings: F64, dead: NDArray[np.bool_]) -> Detections:
+        """Network + post-processing of one frame ``(42, 3)`` without refinement (the residual
+        search's proposals; inputs already checked)."""
+        x, _ = features(readings[None], dead[None], self.norm)
+        return decode(self.engine.run(x)[0], self.threshold, self.min_angle)
+
+    def identify(self, identities: Any) -> None:
+        """The node's identified tracks, ``[(p_n (3,), strut_id, side)]``, for the next frames'
+        per-strut refinement tables (``strut_tables``; nominal for the others)."""
+        self.identities = tuple(identities)
+
+    def _refine(self, r: F64, alive: NDArray[np.bool_], det: Detections) -> Detections:
+        if self.refiner is None or len(det) == 0:
+            return det
+        models = None
+        if self.strut_tables is not None and self.identities:
+            models = self.strut_tables.models_for(det.p_n, self.identities)
+        out: Detections = self.refiner.refine(r, alive, det, models)
+        if self.search is not None:
+            out = self.search.extend(self.detect, r, alive, det, out, models)[0]
+        return out
 
     def locate_batch(
         self, readings: ArrayLike, dead_mask: ArrayLike | None = None
@@ -297,8 +330,4 @@ class Localizer:
         x, alive = features(r, m, self.norm)
         out = self.engine.run(x)
         dets = [decode(o, self.threshold, self.min_angle) for o in out]
-        if self.refiner is not None:
-            dets = [
-                self.refiner.refine(r[i], alive[i], d) if len(d) else d for i, d in enumerate(dets)
-            ]
-        return dets
+        return [self._refine(r[i], alive[i], d) for i, d in enumerate(dets)]

@@ -4,7 +4,8 @@
     model = ""              # "" = the shipped models/localizer.onnx
     threshold = 0.9
     backend = "auto"        # "auto" | "onnxruntime" | "numpy" (numpy: no onnxruntime needed)
-    refine = false          # physics refinement after the network (.refine)
+    refine = false          # physics refinement after the network (.refine), the residual
+                            # search for missed arrays (.residual) and per-strut tables
     response = ""           # response model for `refine` ("" = the shipped models/response.npz)
     calibration = ""        # magnetometer offsets file ("" = node-<id>.magcal.json, see below)
 
@@ -12,6 +13,10 @@ The keys are in :data:`freesn_agent.config.LOCALIZER_KEYS` (the TOML checker ref
 their values are checked here, when the agent starts (:func:`localizer_options`), with the same
 :class:`~freesn_agent.schema.Checker` messages (file, key path).  Relative ``response`` and
 ``calibration`` paths are relative to the config file (``model`` keeps its meaning: as given).
+
+With ``refine``, an identified strut's array is refined with that strut's calibrated table when
+the state directory holds one (``<state dir>/struts/strut-<id>-<lower|upper>.npz``,
+:mod:`.strut_tables`; :func:`strut_tables_dir`), with the nominal ``response`` otherwise.
 
 ``calibration`` (:mod:`.calibration`, written by ``freesn calibrate node``): the default file is
 ``node-<id>.magcal.json`` in the agent's state directory — the directory of ``agent.epoch_file``
@@ -86,6 +91,18 @@ def calibration_path(cfg: Any, opts: LocalizerOptions) -> tuple[Path | None, boo
     return None, False
 
 
+def strut_tables_dir(cfg: Any, opts: LocalizerOptions) -> Path | None:
+    """Where the per-strut tables are (module docstring): ``struts/`` in the state directory (the
+    directory of ``agent.epoch_file``), or next to the config without one; None for a config
+    built in code without either."""
+    epoch_file = getattr(cfg, "epoch_file", None)
+    if epoch_file:
+        return Path(epoch_file).expanduser().parent / "struts"
+    if opts.config_dir is not None:
+        return opts.config_dir / "struts"
+    return None
+
+
 def load_calibration(cfg: Any, opts: LocalizerOptions) -> Any:
     """The node's :class:`~.calibration.MagCalibration`, or None if not calibrated."""
     from .calibration import MagCalibration
@@ -105,18 +122,24 @@ def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
     """The node's :class:`~.model.Localizer` (``model``, ``threshold``, ``backend``, ``refine``)."""
     from .model import Localizer
 
-    refiner = None
+    refiner = search = tables = None
     if opts.refine:
         from .refine import Refiner, RefineSettings
+        from .residual import ResidualSearch
         from .response_model import ResponseModel
+        from .strut_tables import StrutTables
 
         resp = _resolve(opts.response, opts.config_dir) if opts.response else DEFAULT_RESPONSE
         model = ResponseModel.load(resp)
         # the file's settings (chosen by the lab), warm starts on: one frame stream per agent
         refiner = Refiner(model, replace(RefineSettings.from_meta(model.meta), warm_deg=3.0))
+        search = ResidualSearch(refiner)
+        tables = StrutTables(strut_tables_dir(cfg, opts))
     return Localizer.load(
         cfg.localizer_model or None,
         threshold=cfg.localizer_threshold,
         backend=opts.backend,
         refiner=refiner,
+        search=search,
+        strut_tables=tables,
     )

@@ -116,6 +116,7 @@ class Fit:
     jac_p: F64 | None = None
     jac_age: int = 0
     R: F64 | None = None  # (k, 3, 3) R_n_v of the arrays (else rebuilt from p_n and heading)
+    pred: F64 | None = None  # (42, 3) T sensor frames: the fitted field, background included
 
 
 _EPS = np.zeros((3, 3, 3))
@@ -206,6 +207,7 @@ class Refiner:
         self._cos_near = math.cos(math.radians(s.near_deg))
         self.last: Fit | None = None  # diagnostics of the last refine() call
         self._prev: Fit | None = None  # accepted fits of the last call (warm starts)
+        self._prev_models: list[int] = []  # id() of their response models
 
     # ------------------------------------------------------------------ model
     def _models(self, models: Sequence[ResponseModel | None] | None, k: int) -> list[ResponseModel]:
@@ -272,9 +274,11 @@ class Refiner:
         symmetric = all(m.fold for m in models)
         nh = s.headings if symmetric else 2 * s.headings
         hs = np.arange(nh) * ((math.pi if symmetric else 2.0 * math.pi) / nh)
-        gs = np.asarray(s.gaps_mm) * 1e-3
+        gaps = tuple(g * 1e-3 for g in s.gaps_mm)
+        gs = np.asarray(gaps)
         H = np.repeat(hs, len(gs))
-        G = np.tile(gs, nh)
+        K = np.tile(np.arange(len(gs)), nh)  # start gaps: the table sliced there once
+        G = gs[K]
         c, sh = np.cos(H)[:, None], np.sin(H)[:, None]
         n_, e_ = _basis(p0)
         out_h, out_g = np.empty(len(p0)), np.empty(len(p0))
@@ -284,7 +288,9 @@ class Refiner:
             R[:, :, 0] = c * n_[j] + sh * e_[j]
             R[:, :, 1] = sh * n_[j] - c * e_[j]
             R[:, :, 2] = p
-            f = self._field(R, G, [models[j]] * len(H), near)  # (c, s, 3) node frame
+            v = np.matmul(self.sites[near], R)  # (c, s, 3) sensor directions, array frames
+            bv = models[j].lookup_slices(v, K, gaps)
+            f = np.matmul(bv, np.transpose(R, (0, 2, 1)))  # (c, s, 3) node frame
             fs = np.matmul(self.R_m_n[near], f[..., None])[..., 0]
             sig2 = self._noise + (s.rel_error**2) * (fs * fs).sum(-1, keepdims=True)
             e2 = np.minimum((fs - meas[near]) ** 2 / sig2, (10.0 * s.huber) ** 2)  # robust
@@ -380,7 +386,7 @@ class Refiner:
         Ju = Rmn[rows]  # ∂b_s/∂u (n_obs, 3)
         eps2, c_h = s.rel_error**2, s.huber
         lam = 1e-3
-        best: tuple[Any, ...] | None = None  # cost, R, gap, u, J, r, w, J not normalised
+        best: tuple[Any, ...] | None = None  # cost, R, gap, u, J, r, w, J not normalised, pred
         it = 0
         diag = np.arange(4 * k + 3)
         final = False  # the last evaluation needs no Jacobian
@@ -400,12 +406,12 @@ class Refiner:
             cost = float(np.sum(np.where(big, 2 * c_h * a - c_h * c_h, r * r)))
             if best is not None and cost > best[0]:  # rejected: back to the best, more damping
                 lam *= 4.0
-                cost, R, gap, u, J, r, w, _ = best
+                cost, R, gap, u, J, r, w, _, _ = best
                 if final:
                     break
             elif final:
                 assert best is not None  # the first evaluation is never the final one
-                best = (cost, R, gap, u, best[4], r, np.ones_like(r), best[7])
+                best = (cost, R, gap, u, best[4], r, np.ones_like(r), best[7], pred)
                 break
             else:
                 lam = max(lam / 3.0, 1e-7)
@@ -413,7 +419,7 @@ class Refiner:
                 Ja = np.transpose(Jb, (1, 2, 0, 3)).reshape(126, 4 * k)[rows]
                 Jr = np.concatenate([Ja, Ju], axis=1)
                 J = Jr / sig[:, None]
-                best = (cost, R, gap, u, J, r, w, Jr)
+                best = (cost, R, gap, u, J, r, w, Jr, pred)
             JW = J * w[:, None]
             A = J.T @ JW
             A[diag, diag] *= 1.0 + lam
@@ -430,10 +436,10 @@ class Refiner:
             gap = np.clip(best[2] + dx[:, 3] * 1e-3, 0.0, gmax)
             u = best[3] + delta[4 * k :]
         assert best is not None
-        cost, R, gap, u, _J, r, _w, Jr = best
+        cost, R, gap, u, _J, r, _w, Jr, pred = best
         p = R[:, :, 2].copy()
         fit = Fit(p, _heading(p, R[:, :, 0]), gap, u, self._rms_near(p, r, sens, use), cost, it)
-        fit.jac, fit.jac_rows, fit.jac_p, fit.R = Jr, rows, p, R
+        fit.jac, fit.jac_rows, fit.jac_p, fit.R, fit.pred = Jr, rows, p, R, pred.reshape(42, 3)
         return fit
 
     def _rms_near(self, p: F64, r: F64, sens: NDArray[np.int64], use: B64) -> F64:
@@ -526,11 +532,15 @@ class Refiner:
         s = self.settings
         fit = None
         prev = self._prev
-        if s.warm_deg > 0.0 and prev is not None and models is None:
+        mods = self._models(models, len(det))
+        if s.warm_deg > 0.0 and prev is not None:
             cosang = det.p_n @ prev.p_n.T  # (n, m)
             j = np.argmax(cosang, axis=1)
             near = cosang[np.arange(len(det)), j] >= math.cos(math.radians(s.warm_deg))
-            if near.all() and len(set(j.tolist())) == len(j):
+            # a warm start only with the model each array had (a table that changed — a track
+            # just identified — may flip the heading by π: start that frame from the grid)
+            same_models = [id(m) for m in mods] == [self._prev_models[q] for q in j.tolist()]
+            if near.all() and same_models and len(set(j.tolist())) == len(j):
                 same = len(j) == len(prev.p_n) and bool(np.all(j == np.arange(len(j))))
                 if same and prev.jac is not None and prev.jac_p is not None:
                     drift = float(np.min(np.sum(prev.p_n * prev.jac_p, axis=1)))
@@ -538,16 +548,17 @@ class Refiner:
                         fin = np.isfinite(r)
                         meas = np.where(fin, r, 0.0)
                         use = fin & alive[:, None] & (np.abs(meas) < s.clip)
-                        fit = self._chord(meas, use, prev, [self.model] * len(j))
+                        fit = self._chord(meas, use, prev, mods)
                 if fit is None:
                     fit = self.fit(
-                        r, alive, prev.p_n[j], None, prev.heading[j], prev.gap[j], s.warm_iter
+                        r, alive, prev.p_n[j], mods, prev.heading[j], prev.gap[j], s.warm_iter
                     )
         if fit is None:
-            fit = self.fit(r, alive, det.p_n, models)
+            fit = self.fit(r, alive, det.p_n, mods)
         fit.ok = self.accept(fit, det.p_n)
         self.last = fit
         self._prev = _subset(fit, fit.ok) if fit.ok.any() else None
+        self._prev_models = [id(m) for m, ok in zip(mods, fit.ok, strict=True) if ok]
         p = np.where(fit.ok[:, None], fit.p_n, det.p_n)
         return Detections(p, det.score, det.triangle)
 

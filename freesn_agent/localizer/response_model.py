@@ -145,11 +145,9 @@ class ResponseModel:
                 )
         return gi, w
 
-    def _eval(self, v: F64, gap: F64, grad: bool) -> tuple[F64, ...]:
-        """At directions ``v (n, s, 3)`` with one gap per row ``gap (n,)``: the field ``B (n, s,
-        3)``; with ``grad`` also ``∂B/∂θ``, ``∂B/∂φ / sin θ``, ``e_θ``, ``e_φ`` (each ``(n, s,
-        3)``) and ``∂B/∂gap``."""
-        n, ns = v.shape[:2]
+    def _cells(self, v: F64) -> tuple[F64, NDArray[np.int64], F64, F64, NDArray[np.int64]]:
+        """Table cells of directions ``v (..., 3)``: ``z``, θ row, θ and φ fractions and the flat
+        indices ``(..., 4)`` of the cell's corners (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1; φ wraps)."""
         z = v[..., 2]
         ut = np.interp(np.arccos(np.clip(z, -1.0, 1.0)), self._theta_rad, self._theta_idx)
         it = np.minimum(ut.astype(np.int64), self.n_theta - 2)
@@ -158,9 +156,38 @@ class ResponseModel:
         fl = np.floor(up)
         ip = fl.astype(np.int64) % self.n_phi
         fp = up - fl
-        # corners (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1); φ wraps at 360°
         idx4 = (it * self.n_phi + ip)[..., None] + self._row_offsets
         idx4[..., 1::2] -= np.where(ip == self.n_phi - 1, self.n_phi, 0)[..., None]
+        return z, it, ft, fp, idx4
+
+    def slices(self, gaps: tuple[float, ...]) -> NDArray[np.float32]:
+        """The table at fixed gaps ``(len(gaps), n_theta · n_phi, 3)`` (T): the gap interpolation
+        done once (cached), for many lookups at those gaps (the refinement's start grid)."""
+        key = tuple(float(g) for g in gaps)
+        cache: dict[tuple[float, ...], NDArray[np.float32]] = self.__dict__.setdefault(
+            "_slices", {}
+        )
+        if key not in cache:
+            gi, w = self._gap_weights(np.asarray(key, dtype=np.float64), False)
+            per = self._flat.reshape(self.n_gap, -1, 3)
+            cache[key] = np.einsum("gk,gkpc->gpc", w[:, 0], per[gi]).astype(np.float32)
+        return cache[key]
+
+    def lookup_slices(self, v: F64, k: NDArray[np.int64], gaps: tuple[float, ...]) -> F64:
+        """Field ``(n, s, 3)`` (T, array frame) at directions ``v (n, s, 3)``, row i at the gap
+        ``gaps[k[i]]`` (:meth:`slices`; bilinear in θ, φ as :meth:`lookup`)."""
+        _, _, ft, fp, idx4 = self._cells(v)
+        vals = self.slices(gaps)[k[:, None, None], idx4]  # (n, s, 4, 3)
+        w = (self._wt0 + ft[..., None] * self._wt1) * (self._wp0 + fp[..., None] * self._wp1)
+        out: F64 = np.matmul(w[..., None, :], vals)[..., 0, :]
+        return out
+
+    def _eval(self, v: F64, gap: F64, grad: bool) -> tuple[F64, ...]:
+        """At directions ``v (n, s, 3)`` with one gap per row ``gap (n,)``: the field ``B (n, s,
+        3)``; with ``grad`` also ``∂B/∂θ``, ``∂B/∂φ / sin θ``, ``e_θ``, ``e_φ`` (each ``(n, s,
+        3)``) and ``∂B/∂gap``."""
+        n, ns = v.shape[:2]
+        z, it, ft, fp, idx4 = self._cells(v)
         gi, wg = self._gap_weights(gap, grad)
         idx = idx4[:, :, None, :] + (gi * (self.n_theta * self.n_phi))[:, None, :, None]
         vals = self._flat[idx].reshape(n, ns, 4, 12)  # (n, s, gap node, corner × xyz)

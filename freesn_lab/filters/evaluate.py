@@ -45,16 +45,30 @@ from freesn_agent.filters.strut import StrutFilter, z_meas_h
 from freesn_agent.ids import Side
 from freesn_agent.spec import SPEC, ModuleSpec
 
-from .base import BaseMotion, MovingRig, qconj, qmul, qrot
+from .base import MovingRig, qconj, qmul, qrot
+from .cases import CASES, DEFAULT_CASES, HARD, HARD_UNCALIBRATED, PAPER, Case, calibrate_imu_model
 from .measure import (
     Measure,
     localizer_measure,
     truth_noise_info,
     truth_noise_measure,
 )
-from .plant import OdometryErrors, WheelPlant
+from .plant import WheelPlant
+from .records import StrutRecord, deg_stats
 
-__all__ = ["localizer_measure", "truth_noise_info", "truth_noise_measure"]
+__all__ = [
+    "CASES",
+    "DEFAULT_CASES",
+    "HARD",
+    "HARD_UNCALIBRATED",
+    "PAPER",
+    "Case",
+    "calibrate_imu_model",
+    "deg_stats",
+    "localizer_measure",
+    "truth_noise_info",
+    "truth_noise_measure",
+]
 
 F64 = NDArray[np.float64]
 
@@ -72,128 +86,10 @@ class LoopConfig:
     node_gain: float = 0.02
     omega_th: float = 0.02
     odometry_memory: float = 60.0  # s, online odometry-parameter fit (0: nominal Eq. 7)
+    correction: str = "heading"  # strut filter: "heading" (gravity owns tilt) or "paper" (Eq. 12)
+    heading_gain: float = 0.5  # 1/s, k_ψ of the heading correction
+    accel_bias_online: bool = True  # AccelNormBias on every IMU (gravity's norm)
     gains: ArcGains = field(default_factory=ArcGains)
-
-
-def deg_stats(x: Sequence[float] | F64) -> dict[str, float]:
-    """``{"mean", "rms"}`` of angles in rad, reported in degrees."""
-    a = np.degrees(np.asarray(x, dtype=float))
-    if a.size == 0:
-        return {"mean": math.nan, "rms": math.nan}
-    return {"mean": float(np.mean(a)), "rms": float(np.sqrt(np.mean(a * a)))}
-
-
-@dataclass
-class StrutRecord:
-    """Per-strut error samples (rad) and the controller's per-waypoint errors (rad)."""
-
-    z_meas: list[float] = field(default_factory=list)
-    z_est: list[float] = field(default_factory=list)
-    geodesic: list[float] = field(default_factory=list)
-    euler: list[F64] = field(default_factory=list)
-    reached: list[float] = field(default_factory=list)
-    reached_est: list[float] = field(default_factory=list)
-    timeouts: int = 0
-    p_first: F64 | None = None
-    variation: list[float] = field(default_factory=list)
-    degraded_steps: int = 0
-    gyro_steps: int = 0
-    steps: int = 0
-    odometry_scale: tuple[float, float] = (1.0, 1.0)
-    slip_s: float = 0.0
-
-    def summary(self) -> dict[str, Any]:
-        eu = np.abs(np.asarray(self.euler)) if self.euler else np.zeros((0, 3))
-        return {
-            "z_meas_central_deg": deg_stats(self.z_meas),
-            "z_est_central_deg": deg_stats(self.z_est),
-            "geodesic_deg": deg_stats(self.geodesic),
-            "euler_alpha_deg": deg_stats(eu[:, 0]),
-            "euler_beta_deg": deg_stats(eu[:, 1]),
-            "euler_gamma_deg": deg_stats(eu[:, 2]),
-            "controller": {
-                "waypoints_reached": len(self.reached),
-                "timeouts": self.timeouts,
-                "true_error_at_reach_deg": deg_stats(self.reached),
-                "max_true_error_at_reach_deg": (
-                    float(np.degrees(max(self.reached))) if self.reached else math.nan
-                ),
-                "max_estimated_error_at_reach_deg": (
-                    float(np.degrees(max(self.reached_est))) if self.reached_est else math.nan
-                ),
-            },
-            "degraded_6axis_fraction": self.degraded_steps / max(self.steps, 1),
-            "gyro_fraction": self.gyro_steps / max(self.steps, 1),
-            "odometry_scale_estimate": list(self.odometry_scale),
-            "slip_time_s": self.slip_s,
-        }
-
-
-@dataclass(frozen=True)
-class Case:
-    """One evaluation set-up: the base under the node, the wheels' errors, the IMU residuals.
-
-    ``accel_drift_mg``: 1σ accelerometer bias change (mg, per axis) *after* the six-position
-    calibration (the MPU6050's zero-g level moves ≈0.3-0.5 mg/°C, datasheet: ±35/±60 mg over
-    −40…85 °C; a few degrees of warm-up); ``imu_calibrated``: run the six-position calibration
-    (:mod:`freesn_agent.calibrate_imu`) on each simulated IMU before the run.
-    """
-
-    name: str
-    base: BaseMotion = field(default_factory=lambda: BaseMotion(0.0, yaw_amp=0.0, sway_amp=0.0))
-    odometry: OdometryErrors = field(default_factory=OdometryErrors)
-    imu_calibrated: bool = True
-    accel_drift_mg: float = 0.0
-
-    def describe(self) -> dict[str, Any]:
-        b, o = self.base, self.odometry
-        return {
-            "base": "fixed, level" if b.still else (
-                f"tilt {math.degrees(b.tilt_amp):.0f} deg (periods {b.tilt_periods} s), yaw "
-                f"{math.degrees(b.yaw_amp):.0f} deg ({b.yaw_period} s), sway {b.sway_amp} m "
-                f"({b.sway_periods} s)"
-            ),
-            "wheel_radius_scale": list(o.radius_scale),
-            "wheel_interval_scale": o.interval_scale,
-            "slip": {"rate_hz": o.slip_rate_hz, "duration_s": o.slip_duration_s,
-                     "loss": o.slip_loss, "yaw_rad_s": o.slip_yaw},
-            "imu_six_position_calibrated": self.imu_calibrated,
-            "accel_drift_after_calibration_mg": self.accel_drift_mg,
-        }  # fmt: skip
-
-
-#: the paper's set-up (Sec. VI-C): node fixed and level, wheels exactly as nominal, no slip
-PAPER = Case("paper")
-#: the harder one: a tilting, turning, swaying node; +3 %/−2 % wheel radii, +5 % wheel interval,
-#: slip episodes; accelerometer bias drifts 2 mg (1σ) after its calibration
-HARD = Case(
-    "hard",
-    base=BaseMotion(),
-    odometry=OdometryErrors((1.03, 0.98), 1.05, slip_rate_hz=0.1),
-    accel_drift_mg=2.0,
-)
-#: ablation: the harder set-up with the accelerometers left uncalibrated (the old evaluation's IMU)
-HARD_UNCALIBRATED = dataclasses.replace(HARD, name="hard-uncalibrated", imu_calibrated=False,
-                                        accel_drift_mg=0.0)  # fmt: skip
-CASES = {c.name: c for c in (HARD, PAPER, HARD_UNCALIBRATED)}
-DEFAULT_CASES = ("hard", "paper")
-
-
-def calibrate_imu_model(model: Any, dt: float, samples: int = 200) -> Any:
-    """Run the six-position procedure (:func:`freesn_agent.calibrate_imu.calibrate`) on a
-    simulated MPU6050: ``samples`` still readings per pose, gravity along ±x, ±y, ±z."""
-    from freesn_agent.calibrate_imu import calibrate
-
-    poses: list[F64] = []
-    still = np.zeros((0, 3))
-    for k in range(6):
-        sf = np.zeros(3)
-        sf[k // 2] = 9.80665 * (1.0 if k % 2 == 0 else -1.0)
-        reads = [model.read(np.zeros(3), sf, dt) for _ in range(samples)]
-        poses.append(np.array([r[1] for r in reads]))
-        if k == 0:
-            still = np.array([r[0] for r in reads])
-    return calibrate(still, poses)
 
 
 class _Motor:
@@ -222,7 +118,7 @@ def run_world(
     max_time_s: float = 1e9,
     sensor_params: Any = None,
     case: Case = PAPER,
-    record: dict[int, list[tuple[F64, F64, Any, F64]]] | None = None,
+    record: dict[int, list[tuple[Any, ...]]] | None = None,
 ) -> dict[int, StrutRecord]:
     """Closed loop on ``world`` for the lower vehicles of ``struts`` on node ``node_id``.
 
@@ -230,11 +126,13 @@ def run_world(
     the start: N = H on the paper's fixed level node; struts without entry stay still);
     ``dwell[strut]``: seconds to pause at each reached waypoint; ``case``: the base motion,
     the wheels' errors and the IMU calibration (:class:`Case`).  ``record`` (optional): per
-    strut, every step's ``(gyro − bias, calibrated accel, estimated q_h_s, true q_h_s)`` — the
-    filter's own input and output, for comparisons with other filters on the same data.
+    strut, every step's ``(gyro − bias, calibrated accel, estimated q_h_s, true q_h_s, z_meas_h or
+    None, rate relative to H ω_S − R_s_h ω_H)`` — the filter's own input and output, for
+    comparisons with other filters on the same data.
     """
 
     from freesn_agent.calibrate_imu import gyro_bias_at_rest
+    from freesn_agent.filters.bias import AccelNormBias
     from freesn_sim.sensors import DEFAULT_PARAMS, Mpu6050Model, WheelEncoder
 
     sp = DEFAULT_PARAMS if sensor_params is None else sensor_params
@@ -252,9 +150,13 @@ def run_world(
             drift = case.accel_drift_mg * 1e-3 * 9.80665
             model.accel_bias = model.accel_bias + rng.normal(0.0, drift, 3)
 
-    def accel(key: int | None, a: F64) -> F64:
+    online = {key: AccelNormBias() for key in [None, *struts]} if cfg.accel_bias_online else {}
+
+    def accel(key: int | None, a: F64, g: F64) -> F64:
         c = acal.get(key)
-        return a if c is None else np.asarray(c.accel(a))
+        a = a if c is None else np.asarray(c.accel(a))
+        est = online.get(key)
+        return a if est is None else a - np.asarray(est.update(dt, g, a))
 
     enc = {j: (WheelEncoder(rng, sp), WheelEncoder(rng, sp)) for j in struts}
     wheels_true = {j: WheelPlant(case.odometry, rng, spec) for j in struts}
@@ -263,7 +165,8 @@ def run_world(
     sf = {
         j: StrutFilter(
             gain=cfg.strut_gain, omega_th=cfg.omega_th, spec=spec,
-            odometry_memory=cfg.odometry_memory,
+            odometry_memory=cfg.odometry_memory, correction=cfg.correction,
+            heading_gain=cfg.heading_gain,
         )
         for j in struts
     }  # fmt: skip
@@ -294,7 +197,7 @@ def run_world(
         step += 1
         calibrating = t <= cfg.settle_s
         g_n, a_n = node_imu.read(rig.omega_n(node_id), rig.specific_force_n(node_id), dt)
-        a_n = accel(None, a_n)
+        a_n = accel(None, a_n, g_n - bias_n)
         if calibrating:  # gyro bias at rest (the agents' power-on calibration)
             still_n.append(g_n)
             bias_n = gyro_bias_at_rest(still_n, math.inf)[0] if len(still_n) >= 10 else g_n
@@ -311,7 +214,7 @@ def run_world(
             meas = measure(rig, node_id, [(j, side) for j in struts], predicted=pred)
         for k, j in enumerate(struts):
             g_s, a_s = imu[j].read(rig.omega_s(j), rig.specific_force_s(j), dt)
-            a_s = accel(j, a_s)
+            a_s = accel(j, a_s, g_s - bias_s[j])
             if calibrating:
                 still_s[j].append(g_s)
                 bias_s[j] = (
@@ -326,8 +229,13 @@ def run_world(
             z_h = None if p is None else z_meas_h(p, side, q_h_n)
             est = sf[j].update(g_s - bias_s[j], a_s, wheels, q_h_n, g_n - bias_n, z_h, dt, side)
             q_true = rig.q_h_s(j, node_id)
-            if record is not None:
-                record.setdefault(j, []).append((g_s - bias_s[j], a_s, est.q_h_s, q_true))
+            if record is not None:  # the rate relative to H: ω_S − R_s_h ω_H, H turning with
+                # the vertical part of the node's rate (on the estimates)
+                w_h = np.array([0.0, 0.0, qrot(np.asarray(q_h_n), g_n - bias_n)[2]])
+                g_rel = g_s - bias_s[j] - qrot(qconj(np.asarray(est.q_h_s)), w_h)
+                record.setdefault(j, []).append(
+                    (g_s - bias_s[j], a_s, est.q_h_s, q_true, z_h, g_rel)
+                )
             z_true = qrot(q_true, np.array([0.0, 0.0, 1.0]))
             r = recs[j]
             if not calibrating:
@@ -585,6 +493,9 @@ def evaluate(
             "node_gain": cfg.node_gain,
             "omega_th": cfg.omega_th,
             "odometry_memory_s": cfg.odometry_memory,
+            "strut_correction": cfg.correction,
+            "heading_gain": cfg.heading_gain,
+            "accel_bias_online": cfg.accel_bias_online,
             "dt_s": cfg.dt,
             "localisation_hz": 1.0 / (cfg.dt * cfg.loc_every),
         },
@@ -624,6 +535,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="localisation: the node path with the shipped model (default) or truth+noise",
     )
     p.add_argument(
+        "--correction",
+        choices=["heading", "paper"],
+        default="heading",
+        help="strut filter: heading (gravity owns the tilt, default) or paper (Eq. 12)",
+    )
+    p.add_argument(
         "--case",
         choices=["all", *CASES],
         default="all",
@@ -645,8 +562,9 @@ def run(args: argparse.Namespace) -> int:
         from freesn_lab.plots.filters import FilterFigures
 
         plots = FilterFigures(args.plot)
+    cfg = LoopConfig(correction=getattr(args, "correction", "heading"))
     res = evaluate(
-        args.seed, accel_bias_mg=args.accel_bias_mg, max_time_s=args.max_time,
+        args.seed, cfg, accel_bias_mg=args.accel_bias_mg, max_time_s=args.max_time,
         source=args.source, cases=cases, observe=plots,
     )  # fmt: skip
     if plots is not None:

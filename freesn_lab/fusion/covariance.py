@@ -75,19 +75,14 @@ class InputAccuracy:
 
 
 def strut_attitude_covariance(z_h: ArrayLike, acc: InputAccuracy) -> F64:
-    """(3, 3) covariance (rad²) of the strut filter's attitude error in H at axis ``z_h``."""
+    """(3, 3) covariance (rad²) of the strut filter's attitude error in H at axis ``z_h`` (the
+    Eq. 12 filter's fixed point: :func:`freesn_agent.filters.covariance.paper_attitude_covariance`,
+    which the strut agent reports)."""
+    from freesn_agent.filters.covariance import paper_attitude_covariance
+
     z = np.asarray(z_h, dtype=np.float64)
-    z = z / np.linalg.norm(z)
-    ph = np.diag([1.0, 1.0, 0.0])  # tilts are rotations about horizontal axes
-    pt = np.eye(3) - np.outer(z, z)
-    zx = _skew(z)
-    a = np.vstack([_skew(E_Z), -zx])
-    cov_b = np.zeros((6, 6))
-    cov_b[:3, :3] = acc.accel_tilt**2 * ph
-    cov_b[3:, 3:] = acc.localizer**2 * pt + acc.node_tilt**2 * (zx @ ph @ zx.T)
-    k = np.linalg.pinv(a)
-    out: F64 = k @ cov_b @ k.T
-    return 0.5 * (out + out.T)
+    zt = (float(z[0]), float(z[1]), float(z[2]))
+    return np.array(paper_attitude_covariance(zt, acc.accel_tilt, acc.localizer, acc.node_tilt))
 
 
 def yaw_variance(

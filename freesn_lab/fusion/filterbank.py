@@ -116,7 +116,12 @@ class FilterBank:
         self.struts = topo.struts()
         self.node_f = {n: NodeFilter(gain=node_gain) for n in self.nodes}
         self.node_imu = {n: Mpu6050Model(rng) for n in self.nodes}
-        self.strut_f = {s: StrutFilter(gain=strut_gain, omega_th=omega_th) for s in self.struts}
+        # Eq. 12's correction: these struts stand still on raw accelerometers (the case where the
+        # localisation should pull the tilt; covariance.py is that filter's fixed point)
+        self.strut_f = {
+            s: StrutFilter(gain=strut_gain, omega_th=omega_th, correction="paper")
+            for s in self.struts
+        }
         self.strut_imu = {s: Mpu6050Model(rng) for s in self.struts}
         self.bias: dict[tuple[str, int], F64] = {}
         self.ref = {s: topo.reference_node(s) for s in self.struts}

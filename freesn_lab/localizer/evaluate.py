@@ -14,9 +14,13 @@ Per case and estimator (:mod:`.baselines` defines them): RMS and p95 of the cent
 
 * ``network`` — the shipped GCN (the agent's localizer without refinement);
 * ``hybrid`` — network + refinement on the *calibrated* strut's response (the identity the
-  decoder gives, here from the truth), falling back to the network per detection;
-* ``hybrid_nominal`` — network + refinement on the shipped nominal response model
-  (``models/response.npz``: what an agent runs before its struts are calibrated);
+  decoder gives, here from the truth), falling back to the network per detection, then the
+  residual search for arrays the network missed (``freesn_agent.localizer.residual``: the
+  network again on the field the refined arrays leave over, each proposal accepted only by the
+  refinement's residual test; ``found`` counts the arrays it added or restarted);
+* ``hybrid_no_search`` — the same without the residual search;
+* ``hybrid_nominal`` — network + refinement + residual search on the shipped nominal response
+  model (``models/response.npz``: what an agent runs before its struts are calibrated);
 * ``table_lm`` — no network, no truth: peaks of the strongest sensors, LM on the calibrated
   tables from four heading starts (first ``--baseline-frames`` frames);
 * ``oracle`` — LM from the true pose on the true table (same frames as table-LM);
@@ -50,6 +54,7 @@ from freesn_agent.errors import ConfigError
 from freesn_agent.grid import grid
 from freesn_agent.localizer.model import Localizer
 from freesn_agent.localizer.postprocess import Detections
+from freesn_agent.localizer.residual import ResidualSearch
 from freesn_sim.progress import Progress
 
 from . import baselines as bl
@@ -167,6 +172,8 @@ class Evaluator:
         self.models = bl.Models(EVAL_VARIATION_SEED)
         self.hybrid = bl.hybrid_refiner(self.models.nominal)
         self.hybrid_nominal = bl.hybrid_refiner(self.models.nominal)
+        self.search = ResidualSearch(self.hybrid)
+        self.search_nominal = ResidualSearch(self.hybrid_nominal)
         self.lm = bl.hybrid_refiner(self.models.nominal)
 
     def run(
@@ -184,13 +191,15 @@ class Evaluator:
         dets = self.loc.locate_batch(r, dead)
         t_net = time.process_time() - t0
         hyb: list[F64] = []
+        hyb0: list[F64] = []
         hyn: list[F64] = []
-        fb = fbn = n_det = 0
-        t_h = t_hn = 0.0
+        fb = fbn = n_det = found = found_n = 0
+        t_h = t_hn = t_s = 0.0
         for i, det in enumerate(dets):
             alive = bl.usable(r[i], dead[i])
             if len(det) == 0:
                 hyb.append(det.p_n)
+                hyb0.append(det.p_n)
                 hyn.append(det.p_n)
                 continue
             n_det += len(det)
@@ -200,14 +209,21 @@ class Evaluator:
             t1 = time.process_time()
             assert self.hybrid.last is not None
             fb += int((~self.hybrid.last.ok).sum())
+            hyb0.append(out.p_n)
+            out, _ = self.search.extend(self.loc.detect, r[i], alive, det, out, mods)  # type: ignore[arg-type]
+            t2 = time.process_time()
+            found += self.search.last.added
             hyb.append(out.p_n)
             out = self.hybrid_nominal.refine(
                 r[i], alive, Detections(det.p_n, det.score, det.triangle)
             )
-            t_hn += time.process_time() - t1
+            out, _ = self.search_nominal.extend(self.loc.detect, r[i], alive, det, out)
+            t_hn += time.process_time() - t2
             t_h += t1 - t0
+            t_s += t2 - t1
             assert self.hybrid_nominal.last is not None
             fbn += int((~self.hybrid_nominal.last.ok).sum())
+            found_n += self.search_nominal.last.added
             hyn.append(out.p_n)
         if trace is not None:
             from .train import matched_errors
@@ -217,12 +233,22 @@ class Evaluator:
             )
         res: dict[str, Any] = {
             "network": _metrics([x.p_n for x in dets], d),
-            "hybrid": {**_metrics(hyb, d), "fallback": round(fb / max(n_det, 1), 4)},
-            "hybrid_nominal": {**_metrics(hyn, d), "fallback": round(fbn / max(n_det, 1), 4)},
+            "hybrid": {
+                **_metrics(hyb, d),
+                "fallback": round(fb / max(n_det, 1), 4),
+                "found": found,
+            },
+            "hybrid_no_search": {**_metrics(hyb0, d), "fallback": round(fb / max(n_det, 1), 4)},
+            "hybrid_nominal": {
+                **_metrics(hyn, d),
+                "fallback": round(fbn / max(n_det, 1), 4),
+                "found": found_n,
+            },
             "cpu_ms_per_frame": {
                 "network_batched": round(1e3 * t_net / len(d), 3),
                 "refine_calibrated": round(1e3 * t_h / len(d), 3),
-                "refine_nominal": round(1e3 * t_hn / len(d), 3),
+                "search_calibrated": round(1e3 * t_s / len(d), 3),
+                "refine_and_search_nominal": round(1e3 * t_hn / len(d), 3),
             },
         }
         nb = min(baseline_frames, len(d))
@@ -288,6 +314,7 @@ def evaluate(
             "nodes": EVAL_NODES,
             "seed": seed,
             "refine": ev.hybrid.settings.to_dict(),
+            "search": ev.search.settings.to_dict(),
             "table_lm": {
                 "peak_T": bl.PEAK_T,
                 "peak_sep_deg": bl.PEAK_SEP_DEG,
@@ -337,15 +364,17 @@ def evaluate(
 
 def summary(res: dict[str, Any], command: str) -> dict[str, Any]:
     """The compact form of :func:`evaluate`'s result kept in the model sidecar."""
-    keys = ("network", "hybrid", "hybrid_nominal", "table_lm", "oracle")
+    keys = ("network", "hybrid", "hybrid_no_search", "hybrid_nominal", "table_lm", "oracle")
 
     def row(r: dict[str, Any]) -> dict[str, Any]:
         out: dict[str, Any] = {
             k: {m: r[k][m] for m in ("rms_deg", "p95_deg", "f1")} for k in keys if k in r
         }
-        for k in ("hybrid", "hybrid_nominal"):
+        for k in ("hybrid", "hybrid_no_search", "hybrid_nominal"):
             if k in r:
                 out[k]["fallback"] = r[k]["fallback"]
+            if k in r and "found" in r[k]:
+                out[k]["found"] = r[k]["found"]
         if "crlb_deg" in r:
             out["crlb_deg"] = r["crlb_deg"]
         return out

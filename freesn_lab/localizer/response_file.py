@@ -13,12 +13,15 @@ own (:data:`SELECT_STRUTS` of population :data:`SELECT_VARIATION_SEED`, nodes of
 readings, nominal physics, the network's detections), so that about 1 % of good fits fall back
 to the network; ``max_move_deg`` (how far a fit may move from the network's answer) is the value
 of a small grid that minimises the hybrid's RMS on the same set.  The choice, its inputs and the
-command are recorded in the file's ``meta``.
+command are recorded in the file's ``meta``.  The residual search's gate
+(``meta["search"]``, :mod:`.residual_select`) is kept from the file being replaced; re-run
+``python -m freesn_lab.localizer.residual_select`` after a change of the refinement settings.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -29,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from freesn_agent.errors import ConfigError
 from freesn_agent.ids import Side
 from freesn_agent.localizer.refine import RefineSettings
 from freesn_agent.localizer.response_model import ResponseModel, fold_table
@@ -194,6 +198,13 @@ def main(argv: list[str] | None = None) -> int:
         settings["max_move_deg"] = sel["max_move_deg"]
         model.meta["selection"] = sel["selection"]
     model.meta["refine"] = settings
+    old = Path(a.out)
+    if old.is_file():  # the residual search's gate (.residual_select) survives a re-export
+        with contextlib.suppress(ConfigError):
+            prev = ResponseModel.load(old).meta
+            for key in ("search", "search_selection"):
+                if key in prev:
+                    model.meta[key] = prev[key]
     model.meta["command"] = (
         "python -m freesn_lab.localizer.response_file "
         f"--out {a.out} --select-frames {a.select_frames}"

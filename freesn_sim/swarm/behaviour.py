@@ -12,7 +12,9 @@ behaviour's nodes, in file order, to the scenario's node ids in increasing order
 :meth:`BehaviourDriver.results` gives the outcome (phase and detail as the coordinator reports
 them), per-step times, the configuration changes the world made and how long the coordinator
 took to identify each (from the swarm's :class:`~freesn_sim.swarm.motions.ChangeLog`), and the
-structure's centre-of-mass travel (m, W; Table I masses).
+structure's centre-of-mass travel (m, W; Table I masses), and the fused poses' errors against
+the truth while it runs (sampled every ``pose_every_s``; see :meth:`BehaviourDriver.pose_summary`)
+next to the figure at the start, when the structure stood identified and still.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 
 from protocol import messages as pm
 
+from . import metrics
 from .operator import Operator
 
 __all__ = ["BehaviourDriver", "centre_of_mass"]
@@ -55,6 +58,11 @@ class BehaviourDriver:
         self.com_end: list[float] = []
         self.phase = "NOT STARTED"
         self.detail = ""
+        self.pose_every_s = 0.5
+        #: (t, position RMS mm, orientation RMS deg) of the fused poses while running
+        self.pose_samples: list[tuple[float, float, float]] = []
+        self.pose_start: tuple[float | None, float | None] = (None, None)
+        self._next_pose = 0.0
 
     def _address_of(self, m: pm.ModuleId) -> tuple[str, int]:
         sw = self.swarm
@@ -91,6 +99,8 @@ class BehaviourDriver:
         self.command_id = self.operator.command(now, pm.ModuleId.coordinator(), msg)
         self.t_sent = now
         self.com_start = centre_of_mass(self.swarm.world)
+        prms, arms, _n = self._pose_errors()
+        self.pose_start = (prms, arms)
         self.phase = "SENT"
 
     def poll(self, now: float) -> bool:
@@ -112,10 +122,39 @@ class BehaviourDriver:
         if self.t_started is None:
             self.t_started = run.started
         self.phase, self.detail = run.phase.name, run.detail
+        if now >= self._next_pose:
+            self._next_pose = now + self.pose_every_s
+            prms, arms, _n = self._pose_errors()
+            if prms is not None and arms is not None:
+                self.pose_samples.append((now - self.swarm.t_start, prms, arms))
         if run.phase is pm.BehaviourPhase.RUNNING:
             return True
         self._end(now)
         return False
+
+    def _pose_errors(self) -> tuple[float | None, float | None, int]:
+        return metrics.pose_errors(self.swarm.world, self.swarm.coordinator.core.estimate)
+
+    def pose_summary(self) -> dict[str, Any]:
+        """The fused poses while the behaviour ran: samples, RMS over the samples of the
+        per-sample position (mm) / orientation (deg) RMS, the median and the worst sample, and
+        the figures at the start (identified, standing still)."""
+        if not self.pose_samples:
+            return {"samples": 0}
+        pos = np.array([p for _t, p, _a in self.pose_samples])
+        ang = np.array([a for _t, _p, a in self.pose_samples])
+        return {
+            "samples": len(pos),
+            "every_s": self.pose_every_s,
+            "position_rms_mm": round(float(np.sqrt(np.mean(pos**2))), 3),
+            "position_median_mm": round(float(np.median(pos)), 3),
+            "position_max_mm": round(float(pos.max()), 3),
+            "orientation_rms_deg": round(float(np.sqrt(np.mean(ang**2))), 3),
+            "orientation_median_deg": round(float(np.median(ang)), 3),
+            "orientation_max_deg": round(float(ang.max()), 3),
+            "start_position_rms_mm": self.pose_start[0],
+            "start_orientation_rms_deg": self.pose_start[1],
+        }
 
     def _end(self, now: float) -> None:
         self.t_ended = now
@@ -152,6 +191,7 @@ class BehaviourDriver:
             "com_end_m": com_end,
             "com_travel_m": travel,
             "com_travel_horizontal_m": float(np.hypot(travel[0], travel[1])) if travel else None,
+            "poses_during": self.pose_summary(),
         }
 
     async def close(self) -> None:

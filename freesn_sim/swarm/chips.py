@@ -15,9 +15,15 @@ Truth in, readings out (sans-IO): ``b_true (42, 3)`` T node frame, ``omega (3,)`
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from freesn_agent.calibrate_imu import ImuCalibration
+
+    from ..sensors import Mpu6050Model
 
 F64 = NDArray[np.float64]
 
@@ -31,7 +37,7 @@ class _Imu:
     def __init__(self, rng: np.random.Generator) -> None:
         from ..sensors import Mpu6050Model
 
-        self.model = Mpu6050Model(rng)
+        self.model = Mpu6050Model(rng, block=64)  # the chip owns its rng: draw ahead
         self._t: float | None = None
 
     def _dt(self, t: float) -> float:
@@ -86,3 +92,36 @@ class StrutChips(_Imu):
         self.counts = counts
         out: F64 = counts * self.rad_per_count
         return out
+
+
+def six_position_calibration(model: Mpu6050Model, samples: int = 200) -> ImuCalibration:
+    """What ``freesn calibrate imu`` records from MPU6050 ``model``: ``samples`` still readings
+    at 100 Hz in each of its six poses (each axis up, then down; the first also gives the gyro
+    bias), fitted by :func:`freesn_agent.calibrate_imu.calibrate`.  Advances ``model``."""
+    from freesn_agent.calibrate_imu import G0, calibrate
+
+    still: F64 | None = None
+    poses = []
+    for k in range(6):
+        sf = np.zeros(3)
+        sf[k // 2] = G0 if k % 2 == 0 else -G0
+        reads = [model.read(np.zeros(3), sf, DEFAULT_IMU_DT) for _ in range(samples)]
+        poses.append(np.array([a for _, a in reads]))
+        if still is None:
+            still = np.array([g for g, _ in reads])
+    assert still is not None
+    return calibrate(still, poses)
+
+
+def factory_imu_calibration(seed: int, kind: str, module_id: int) -> ImuCalibration:
+    """Module ``kind``:``module_id``'s IMU calibration as ``freesn calibrate imu`` would record it
+    before the run (:func:`six_position_calibration`) on a twin of the module's MPU6050 — same
+    seed, hence the same biases; its own draws, so the chip's in-service readings are
+    untouched."""
+    from dataclasses import replace
+
+    from ..sensors import Mpu6050Model
+
+    tag = {"node": 2, "strut": 3}[kind]
+    twin = Mpu6050Model(np.random.default_rng([seed, tag, module_id]), block=64)
+    return replace(six_position_calibration(twin), module=f"{kind}:{module_id}")

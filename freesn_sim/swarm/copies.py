@@ -11,6 +11,8 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 #: module ids of copy ``c`` are offset by ``ID_STRIDE * c``
 ID_STRIDE = 10
 
@@ -78,6 +80,28 @@ class MultiWorld:
     def step(self, dt: float) -> None:
         for w in self.worlds:
             w.step(dt)
+
+    def _groups(self, table: dict[int, Any], ids: list[int]) -> list[tuple[Any, list[int]]]:
+        """``(world, positions in ids)`` for each world holding some of ``ids``."""
+        by: dict[int, tuple[Any, list[int]]] = {}
+        for k, i in enumerate(ids):
+            w = table[i]
+            by.setdefault(id(w), (w, []))[1].append(k)
+        return list(by.values())
+
+    def body_truth(self, kind: str, ids: list[int]) -> tuple[Any, Any]:
+        """:meth:`freesn_sim.world.WorldView.body_truth` over the copies (same order)."""
+        om, sf = np.zeros((len(ids), 3)), np.zeros((len(ids), 3))
+        for w, pos in self._groups(self._node if kind == "node" else self._strut, ids):
+            om[pos], sf[pos] = w.body_truth(kind, [ids[k] for k in pos])
+        return om, sf
+
+    def strut_truth(self, ids: list[int]) -> tuple[Any, Any]:
+        """:meth:`freesn_sim.world.WorldView.strut_truth` over the copies (same order)."""
+        ang, h = np.zeros((len(ids), 2, 2)), np.zeros((len(ids), 2))
+        for w, pos in self._groups(self._strut, ids):
+            ang[pos], h[pos] = w.strut_truth([ids[k] for k in pos])
+        return ang, h
 
 
 def scenario_copies(name: str, copies: int, spacing: float = 0.6) -> Any:

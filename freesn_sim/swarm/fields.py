@@ -15,11 +15,16 @@ Static fast path: a node's field is memoised on the world state the model's inpu
 from (the node's world rotation and, per attached connector, strut, side, magnet height and
 R_N_V: :meth:`FieldTables._state_key`, read without building the array poses), so a node whose
 connectors did not move since the last read costs a comparison instead of an evaluation
-(measured in ``bench/bench_field.py``) and returns the same values.
+(measured in ``bench/bench_field.py``) and returns the same values.  A node whose connectors kept
+their poses while only magnets moved (the identification swing) reuses its array poses with the
+new heights instead of rebuilding them from the world, and the model's gap-node caches
+(:class:`freesn_sim.posefield.GapNodeCache`) reduce its evaluation to the gap sums
+(``bench/bench_swarm_scale.py`` measures both).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import time
 from pathlib import Path
@@ -65,6 +70,8 @@ class FieldTables:
         self.evaluations = 0  # model evaluations (memo misses)
         self.seconds = 0.0  # wall time spent building or loading connector tables, s
         self._memo: dict[int, tuple[bytes, F64]] = {}
+        #: per node: (pose part of its state key, its array poses) of the last evaluation
+        self._poses: dict[int, tuple[bytes, list[Any]]] = {}
 
     def _variation(self, strut_id: int) -> Any:
         from ..variation import StrutVariation
@@ -85,29 +92,52 @@ class FieldTables:
         rotation and, per attached connector, the strut and side, magnet height and R_N_V
         (p_n and heading; a strut's variation never changes) — what :meth:`World.arrays`
         builds the array poses from, at a fraction of its cost."""
+        pose, heights = self._pose_key(node)
+        return pose + struct.pack(f"<{len(heights)}d", *heights)
+
+    def _pose_key(self, node: int) -> tuple[bytes, list[float]]:
+        """(the state key without the magnet heights, the heights in :meth:`World.arrays`
+        order)."""
         w = self.world
         parts = [np.ascontiguousarray(w.r_w_n(node), dtype=np.float64).tobytes()]
+        heights = []
         for sid, side in w.connectors_on(node):
-            parts.append(struct.pack("<2id", sid, int(side), float(w.magnet_height(sid, side))))
+            parts.append(struct.pack("<2i", sid, int(side)))
+            heights.append(float(w.magnet_height(sid, side)))
             # R_N_V: p_n is its z column, the heading a function of its x and z columns
             parts.append(np.ascontiguousarray(w.r_n_v(sid, side), dtype=np.float64).tobytes())
-        return b"".join(parts)
+        return b"".join(parts), heights
 
-    def _memo_hit(self, node: int) -> tuple[bytes, F64 | None]:
-        """(key, memoised field or None) for ``node``."""
+    def _arrays(self, node: int, pose: bytes, heights: list[float]) -> list[Any]:
+        """``World.arrays(node)``; when its connectors kept their poses (``pose``, from
+        :meth:`_pose_key`) since the last call and only magnet heights changed, the last poses
+        with the new ``heights`` (the same values)."""
+        prev = self._poses.get(node)
+        if prev is not None and prev[0] == pose:
+            return [
+                dataclasses.replace(a, magnet_height=h)
+                for a, h in zip(prev[1], heights, strict=True)
+            ]
+        arrays = self.world.arrays(node)
+        self._poses[node] = (pose, arrays)
+        return list(arrays)
+
+    def _memo_hit(self, node: int) -> tuple[bytes, F64 | None, bytes, list[float]]:
+        """(key, memoised field or None, pose key, heights: :meth:`_pose_key`) for ``node``."""
+        pose, heights = self._pose_key(node)
         if not self.memo:
-            return b"", None
-        key = self._state_key(node)
+            return b"", None, pose, heights
+        key = pose + struct.pack(f"<{len(heights)}d", *heights)
         hit = self._memo.get(node)
-        return key, (hit[1].copy() if hit is not None and hit[0] == key else None)
+        return key, (hit[1].copy() if hit is not None and hit[0] == key else None), pose, heights
 
     def field_n(self, node: int) -> F64:
         """True field (42, 3) T at node ``node``'s sensors, node frame."""
         w = self.world
-        key, got = self._memo_hit(node)
+        key, got, pose, heights = self._memo_hit(node)
         if got is not None:
             return got
-        arrays = w.arrays(node)
+        arrays = self._arrays(node, pose, heights)
         R = w.r_w_n(node)
         n0 = self.model.n_connectors
         t0 = time.perf_counter()
@@ -128,11 +158,11 @@ class FieldTables:
         out: dict[int, F64] = {}
         miss: list[tuple[int, Any, F64, bytes]] = []
         for n in nodes:
-            key, got = self._memo_hit(n)
+            key, got, pose, heights = self._memo_hit(n)
             if got is not None:
                 out[n] = got
             else:
-                miss.append((n, w.arrays(n), w.r_w_n(n), key))
+                miss.append((n, self._arrays(n, pose, heights), w.r_w_n(n), key))
         if not miss:
             return out
         n0 = self.model.n_connectors

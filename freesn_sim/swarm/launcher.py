@@ -32,6 +32,7 @@ from protocol.signing import SwarmKey
 
 from . import metrics
 from .behaviour import BehaviourDriver
+from .chips import factory_imu_calibration
 from .clock import run_on_loop
 from .copies import build_copies_world, scenario_copies
 from .motions import ChangeLog, MotionPlayer, phantom_edges, time_budget
@@ -72,6 +73,9 @@ class SwarmOptions:
     behaviour_budget: float = 1800.0
     #: > 0: the agents in that many processes, real time (freesn_sim.swarm.workers)
     workers: int = 0
+    #: every module's IMU calibrated before the run, as a lab would (``freesn calibrate imu``
+    #: on a twin of its chip, :func:`.chips.factory_imu_calibration`); False: raw MPU6050s
+    calibrate_imu: bool = False
 
 
 def default_cache_dir() -> str:
@@ -192,6 +196,11 @@ class Swarm:
             hal_ctx=HalContext(mid, kind, sim=self.hal_port(kind, mid)),
             localizer=self._localizer_for(mid) if kind == "node" else None,
             faults=self._faults(int(me.packed)),
+            imu_calibration=(
+                factory_imu_calibration(self.opts.seed, kind, mid)
+                if self.opts.calibrate_imu
+                else None
+            ),
         )
         await rt.start()
         self.agents[me] = rt

@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 
 from freesn_agent.ids import Side
 
-from .chips import NodeChips, StrutChips
+from .chips import NodeChips, StrutChips, factory_imu_calibration
 from .worldserver import OP_MAG_READ, OP_MAGNET, OP_WHEELS, PortLayout
 
 F64 = NDArray[np.float64]
@@ -51,6 +51,8 @@ class WorkerSpec:
     #: snapshot would start every attitude filter from a zero accelerometer)
     first_snapshot: bytes = b""
     lag_probe_s: float = 0.05
+    #: the agents start with their factory IMU calibration (SwarmOptions.calibrate_imu)
+    calibrate_imu: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -206,6 +208,9 @@ async def serve(conn: Any) -> None:
             hal_ctx=HalContext(mid, kind, sim=port),
             localizer=localizer if kind == "node" else None,
             faults=faults,
+            imu_calibration=(
+                factory_imu_calibration(spec.seed, kind, mid) if spec.calibrate_imu else None
+            ),
         )
         await rt.start()
         agents[int(cfg.me.packed)] = rt

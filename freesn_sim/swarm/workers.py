@@ -43,7 +43,7 @@ from .workerproc import THREAD_ENV, WorkerSpec
 from .worldserver import PortLayout, WorldServer
 
 #: seconds to wait for a worker to start its agents / to report and exit
-START_TIMEOUT_S = 120.0
+START_TIMEOUT_S = 900.0  # 55 agents per worker take minutes to start on a loaded 2-core machine
 STOP_TIMEOUT_S = 30.0
 
 
@@ -154,6 +154,7 @@ class WorkerSwarm(Swarm):
             secret=self.key.secret,
             key_id=self.key.key_id,
             first_snapshot=self.server.snapshots()[i].tobytes(),
+            calibrate_imu=self.opts.calibrate_imu,
         )
 
     async def start_workers(self) -> None:

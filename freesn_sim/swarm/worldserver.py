@@ -15,7 +15,9 @@ per strut  ω (3,) rad/s, specific force (3,) m/s² (strut body); wheel angles (
 
 The worker sends back float64 rows ``[op, module, side, a, b]``: wheel speeds (rad/s), magnet
 height targets (m), and "node n read its magnetometers at t" notices.  The field is the costly
-part of the world (≈1.2 ms per node in a batch of 40, 2.9 ms alone): a node's field is evaluated
+part of the world (≈1.1 ms per node in a batch of 40 when connectors move, 2.9 ms alone; ≈0.3 ms
+while only magnets move — the identification swing — through the model's gap-node caches,
+``bench/bench_swarm_scale.py``): a node's field is evaluated
 only at the last step before its next read (the notices tell when: last read + read period),
 only if its connectors moved (the memo of :class:`~.fields.FieldTables`), and all due nodes in one
 vectorised call — so the agent reads the state of the latest step, as in the single-process
@@ -98,6 +100,16 @@ class WorldServer:
         self._computed_at: dict[int, float] = {}
         self._last_read: dict[int, float] = {}
         self._bufs = [np.zeros(lay.size) for lay in self.layouts]
+        #: read the world in one batch per layout (False: module by module, for comparison)
+        self.batched = True
+        # per layout: snapshot indices (nodes (k, 6): ω, specific force; struts (k, 12))
+        self._index = [
+            (
+                np.array([[o + 126 + j for j in range(6)] for o in lay.node_at.values()], int),
+                np.array([[o + j for j in range(STRUT_WIDTH)] for o in lay.strut_at.values()], int),
+            )
+            for lay in self.layouts
+        ]
 
     # ------------------------------------------------------------------ commands
     def apply(self, rows: F64) -> None:
@@ -150,7 +162,11 @@ class WorldServer:
         return self.snapshots()
 
     def snapshots(self) -> list[F64]:
-        """The current truth for every layout (no stepping)."""
+        """The current truth for every layout (no stepping): one batched read of the world per
+        layout where it offers one (:meth:`freesn_sim.world.WorldView.body_truth` /
+        ``strut_truth``; the same values), module by module otherwise (the physics world)."""
+        if self.batched and hasattr(self.world, "body_truth"):
+            return self._snapshots_batched()
         w = self.world
         t = float(w.time)
         for lay, buf in zip(self.layouts, self._bufs, strict=True):
@@ -168,4 +184,23 @@ class WorldServer:
                 buf[o + 8 : o + 10] = w.wheel_angles(s, Side(1))
                 buf[o + 10] = w.magnet_height(s, Side(0))
                 buf[o + 11] = w.magnet_height(s, Side(1))
+        return self._bufs
+
+    def _snapshots_batched(self) -> list[F64]:
+        w = self.world
+        t = float(w.time)
+        for lay, buf, (ni, si) in zip(self.layouts, self._bufs, self._index, strict=True):
+            buf[0], buf[1] = t, float(self.steps)
+            for n, o in lay.node_at.items():
+                f = self._field.get(n)
+                if f is not None:
+                    buf[o : o + 126] = f.reshape(-1)
+            if lay.node_ids:
+                om, sf = w.body_truth("node", lay.node_ids)
+                buf[ni] = np.concatenate([om, sf], axis=1)
+            if lay.strut_ids:
+                om, sf = w.body_truth("strut", lay.strut_ids)
+                ang, h = w.strut_truth(lay.strut_ids)
+                n = len(lay.strut_ids)
+                buf[si] = np.concatenate([om, sf, ang.reshape(n, 4), h], axis=1)
         return self._bufs

@@ -283,6 +283,11 @@ def solve_rates(t: Topology, r: F64, lengths: F64, cmd: F64, w_slip: F64, spec: 
     n_att = len(t.att)
     n_rn = t.n_rot_nodes
     n_rs = len(t.rot) - n_rn
+    if not np.any(cmd):
+        # no vehicle asks to roll: the target is 0, and the least-squares solution below is 0
+        # exactly (a linear solve of a zero right-hand side), so skip the SVD of the closure
+        # Jacobian (the bulk of a static step)
+        return np.zeros((n_rn + n_rs, 3))
     r_s = r[t.a_s]  # (n_att, 3, 3) R_W_S
     # rows: W^(1/2) D R_S^T (ω_S − ω_N) = W^(1/2) (0, ω_f, ω_s)   (Eq. 7, Eq. 13)
     rt = np.swapaxes(r_s, 1, 2).copy()

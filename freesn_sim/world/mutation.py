@@ -302,7 +302,8 @@ class World(WorldView):
             if len(rot):
                 omega = closure.solve_rates(t, r_old, lengths, cmd, self._w_slip, spec)
                 r_int = r_old.copy()
-                r_int[rot] = closure.exp_so3(omega * dt) @ r_old[rot]  # R ← exp(dt ω) R
+                if np.any(omega):  # exp(0) = I exactly: a world at rest keeps R as it is
+                    r_int[rot] = closure.exp_so3(omega * dt) @ r_old[rot]  # R ← exp(dt ω) R
             r, p, res = closure.project(t, r_int, p_old, lengths)
             if res > st.closure_tol and moved:
                 # lifters whose length change the closure cannot absorb stall this step

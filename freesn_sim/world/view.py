@@ -13,6 +13,7 @@ Self-reconfigurable Robot – FreeSN".
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -24,7 +25,7 @@ from freesn_agent.frames import heading_of
 from freesn_agent.ids import Side
 from freesn_agent.spec import ModuleSpec
 
-from .state import D_UPPER, GRAVITY, VehicleSlip, WorldState
+from .state import D_UPPER, GRAVITY, NODE, VehicleSlip, WorldState
 
 if TYPE_CHECKING:  # imported lazily at run time: it pulls in magpylib
     from ..field import ArrayPose
@@ -346,9 +347,35 @@ class WorldView:
         return _copy(st.omega_b[st.row_s(strut_id)])
 
     def _specific_force(self, row: int) -> F64:
-        st = self._state
-        out: F64 = st.r[row].T @ (st.acc[row] - GRAVITY)
+        out: F64 = self._specific_forces(np.array([row], dtype=np.int64))[0]
         return out
+
+    def _specific_forces(self, rows: NDArray[np.int64]) -> F64:
+        """``(k, 3)`` m/s², ``Rᵀ(a − g)`` of module rows ``rows``: elementwise products and
+        sums, so a row's value does not depend on the batch it is computed in."""
+        st = self._state
+        r, d = st.r[rows], st.acc[rows] - GRAVITY
+        out: F64 = r[:, 0, :] * d[:, 0:1] + r[:, 1, :] * d[:, 1:2] + r[:, 2, :] * d[:, 2:3]
+        return out
+
+    def body_truth(self, kind: str, ids: Sequence[int]) -> tuple[F64, F64]:
+        """``(ω (k, 3) rad/s, specific force (k, 3) m/s²)`` in the body frames of modules
+        ``ids`` of ``kind`` ("node" / "strut"): :meth:`omega_n` / :meth:`specific_force_n`
+        (or the strut ones) for many modules in one call, the same values."""
+        st = self._state
+        row = st.row_n if kind == NODE else st.row_s
+        rows = np.array([row(i) for i in ids], dtype=np.int64)
+        return st.omega_b[rows].copy(), self._specific_forces(rows)
+
+    def strut_truth(self, ids: Sequence[int]) -> tuple[F64, F64]:
+        """``(wheel angles (k, 2, 2) rad [strut, side, (left, right)], magnet heights (k, 2)
+        m [strut, side])`` of struts ``ids``: :meth:`wheel_angles` / :meth:`magnet_height` for
+        many struts in one call."""
+        st = self._state
+        cs = [st.connector(s, side) for s in ids for side in (Side(0), Side(1))]
+        ang = np.array([c.wheel_angle for c in cs], dtype=np.float64).reshape(len(ids), 2, 2)
+        h = np.array([c.height for c in cs], dtype=np.float64).reshape(len(ids), 2)
+        return ang, h
 
     def specific_force_n(self, node_id: int) -> F64:
         """``(3,)`` m/s², specific force ``Rᵀ(a − g)`` at the node centre in N (an ideal

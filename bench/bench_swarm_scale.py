@@ -1,0 +1,209 @@
+"""Per-module cost of the simulated swarm's world process, cut by cut (issue 16).
+
+``freesn swarm --workers N`` keeps the world, its field model and the coordinator in one process
+(:mod:`freesn_sim.swarm.workers`) and the agents in N others.  At fig9 × 10 (110 modules: 40
+nodes, 70 struts) the world process alone needed ≈ 1.3 cores; this benchmark measures its parts
+in process CPU time (the machine is shared), each with the path it replaced in the same run:
+
+* ``world_step``: one step of the ten copies (50 Hz) at rest — the rolling-rate solve is skipped
+  when no wheel is commanded (its answer is exactly zero) — against ``solve_rates`` forced through
+  its full path (a 1e-12 rad/s command, the same matrices) and a step with every vehicle rolling;
+* ``field_swing``: the 40 nodes' fields while every connected magnet swings (identification,
+  Sec. III-C: the poses stay, the gaps change), with the array poses reused and the gap-node
+  caches (:class:`freesn_sim.posefield.GapNodeCache`) against both off; ``field_rolling``: the
+  same while every lower vehicle drives (no reuse possible: a cost floor, not a gain);
+* ``snapshot``: serving both workers their truth, one batched world read per layout against
+  module-by-module reads;
+* ``mpu6050``: one chip read with its normals drawn 64 reads at a time against one draw per read;
+* ``world_process_cores``: the sum at the swarm's rates (world and snapshots at 50 Hz, every
+  node's field at 20 Hz) while identifying and at rest — the world's share of the cores, without
+  the coordinator (the agents run elsewhere).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from typing import Any
+
+COPIES = int(os.environ.get("FREESN_BENCH_SCALE_COPIES", "10"))
+WORLD_DT = 0.02
+READ_HZ = 20.0
+
+
+def _cpu(fn: Callable[[], Any], n: int) -> float:
+    """Mean process CPU seconds of ``fn()`` over ``n`` calls."""
+    t0 = time.process_time()
+    for _ in range(n):
+        fn()
+    return (time.process_time() - t0) / n
+
+
+def _world() -> Any:
+    from freesn_agent.ids import Side
+    from freesn_sim.swarm.copies import build_copies_world, scenario_copies
+
+    w: Any = build_copies_world(scenario_copies("fig9", COPIES), COPIES, 0)
+    for s in w.strut_ids:
+        for side in Side:
+            if w.connection(s, side) is not None:
+                w.set_magnet_height(s, side, 0.6e-3)
+    for _ in range(100):
+        w.step(WORLD_DT)
+    return w
+
+
+def _connected(w: Any) -> list[tuple[int, Any]]:
+    from freesn_agent.ids import Side
+
+    return [(s, d) for s in w.strut_ids for d in Side if w.connection(s, d) is not None]
+
+
+def world_step(w: Any, n: int = 200) -> dict[str, Any]:
+    import numpy as np
+
+    from freesn_agent.ids import Side
+    from freesn_sim.world import closure
+
+    static = _cpu(lambda: w.step(WORLD_DT), n)
+    one = w.worlds[0]
+    st = one._state
+    t = one._topology()
+    lengths, cmd = st.reaches(t.att), st.wheel_cmds(t.att)
+    args = (t, st.r, lengths)
+    fast = _cpu(lambda: closure.solve_rates(*args, cmd, one._w_slip, one.spec), n)
+    tiny = np.full_like(cmd, 1e-12)
+    full = _cpu(lambda: closure.solve_rates(*args, tiny, one._w_slip, one.spec), n)
+    for s in w.strut_ids:
+        if w.connection(s, Side.LOWER) is not None:
+            w.set_wheel_speeds(s, Side.LOWER, 0.05, 0.04)
+    rolling = _cpu(lambda: w.step(WORLD_DT), n // 4)
+    for s in w.strut_ids:
+        w.set_wheel_speeds(s, Side.LOWER, 0.0, 0.0)
+    return {
+        "copies": COPIES,
+        "static_step_ms": round(static * 1e3, 3),
+        "rolling_step_ms": round(rolling * 1e3, 3),
+        "solve_rates_static_ms_per_copy": round(fast * 1e3, 4),
+        "solve_rates_full_path_ms_per_copy": round(full * 1e3, 4),
+        "static_step_before_ms_est": round((static + COPIES * (full - fast)) * 1e3, 3),
+    }
+
+
+def _fields(w: Any, fast: bool) -> Any:
+    from freesn_sim.swarm.fields import FieldTables
+    from freesn_sim.swarm.launcher import default_cache_dir
+
+    ft = FieldTables(w, cache_dir=default_cache_dir())
+    ft.prepare()
+    ft.model.gap_cache = fast
+    return ft
+
+
+def field_cost(w: Any, rolling: bool, n: int = 12) -> dict[str, Any]:
+    """CPU ms per node of a batched evaluation of all nodes, swinging or rolling: the old path
+    (array poses rebuilt, no gap-node caches) and the new one on the same world states."""
+    import numpy as np
+
+    from freesn_agent.ids import Side
+
+    nodes = list(w.node_ids)
+    conn = _connected(w)
+    old, new = _fields(w, False), _fields(w, True)
+    cpu = {"before": 0.0, "after": 0.0}
+    worst = 0.0
+    for k in range(n + 1):
+        for s, side in conn:
+            if rolling:
+                if side is Side.LOWER:
+                    w.set_wheel_speeds(s, side, 0.05, 0.04)
+            else:
+                w.set_magnet_height(s, side, 0.6e-3 + 0.35e-3 * ((k + s) % 2))
+        for _ in range(3):
+            w.step(WORLD_DT)
+        old._poses.clear()  # the old path: array poses rebuilt from the world
+        t0 = time.process_time()
+        a = old.field_many(nodes)
+        t1 = time.process_time()
+        b = new.field_many(nodes)
+        t2 = time.process_time()
+        if k:  # the first round warms both up
+            cpu["before"] += t1 - t0
+            cpu["after"] += t2 - t1
+        worst = max(worst, max(float(np.abs(a[i] - b[i]).max()) for i in nodes))
+    for s in w.strut_ids:
+        w.set_wheel_speeds(s, Side.LOWER, 0.0, 0.0)
+    out: dict[str, Any] = {"nodes": len(nodes)}
+    for key, c in cpu.items():
+        out[f"{key}_ms_per_node"] = round(c / n / len(nodes) * 1e3, 4)
+    out["max_abs_difference_T"] = worst
+    out["speedup"] = round(out["before_ms_per_node"] / out["after_ms_per_node"], 2)
+    return out
+
+
+def snapshot_cost(w: Any, n: int = 300) -> dict[str, Any]:
+    from freesn_sim.swarm.workers import assign
+    from freesn_sim.swarm.worldserver import WorldServer
+
+    lays = assign(list(w.node_ids), list(w.strut_ids), 2)
+    srv = WorldServer(w, None, lays, WORLD_DT, 1.0 / READ_HZ)
+    srv.batched = False
+    before = _cpu(srv.snapshots, n)
+    old = [b.copy() for b in srv.snapshots()]
+    srv.batched = True
+    after = _cpu(srv.snapshots, n)
+    same = all((a == b).all() for a, b in zip(old, srv.snapshots(), strict=True))
+    return {
+        "layouts": len(lays),
+        "before_ms": round(before * 1e3, 4),
+        "after_ms": round(after * 1e3, 4),
+        "identical": bool(same),
+    }
+
+
+def mpu_cost(n: int = 20000) -> dict[str, Any]:
+    import numpy as np
+
+    from freesn_sim.sensors import Mpu6050Model
+
+    om, sf = np.array([0.01, -0.02, 0.3]), np.array([0.1, 0.2, 9.81])
+    out: dict[str, Any] = {}
+    for block in (1, 64):
+        m = Mpu6050Model(np.random.default_rng(3), block=block)
+        out[f"block{block}_us"] = round(_cpu(lambda: m.read(om, sf, 0.01), n) * 1e6, 3)  # noqa: B023
+    return out
+
+
+def run() -> dict[str, Any]:
+    w = _world()
+    ws = world_step(w)
+    swing = field_cost(w, rolling=False)
+    roll = field_cost(w, rolling=True)
+    snap = snapshot_cost(w)
+    nodes = swing["nodes"]
+
+    def cores(step_ms: float, field_ms: float, snap_ms: float) -> float:
+        per_s = (step_ms + snap_ms) / WORLD_DT + field_ms * nodes * READ_HZ
+        return round(float(per_s) / 1e3, 3)
+
+    return {
+        "world_step": ws,
+        "field_swing": swing,
+        "field_rolling": roll,
+        "snapshot": snap,
+        "mpu6050": mpu_cost(),
+        "world_process_cores": {
+            "identifying_before": cores(
+                ws["static_step_before_ms_est"], swing["before_ms_per_node"], snap["before_ms"]
+            ),
+            "identifying_after": cores(
+                ws["static_step_ms"], swing["after_ms_per_node"], snap["after_ms"]
+            ),
+            "at_rest_before": cores(ws["static_step_before_ms_est"], 0.0, snap["before_ms"]),
+            "at_rest_after": cores(ws["static_step_ms"], 0.0, snap["after_ms"]),
+            "note": "CPU-s per simulated second of the world's share (no coordinator); at rest "
+            "every node's field is a memo hit",
+        },
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    }

@@ -1,0 +1,158 @@
+"""The accuracy a strut reports with its estimates (``StrutReport.q_h_s_cov`` / ``yaw_var``).
+
+The coordinator weights Eq. 20 by these (``freesn_coordinator.fusion.ModuleEstimates``), so they
+come from the filters' structure and their inputs' stated accuracy, never from a truth:
+
+* **Attitude** (strut filter, :class:`~freesn_agent.filters.strut.StrutFilter` with the heading
+  correction): gravity alone sets the tilt, so the error about H's horizontal axes is the
+  accelerometer's tilt error ``σ_a`` (its bias over g: :class:`~.bias.AccelNormBias` states it);
+  the localisation vector sets only the rotation about H's vertical, through the azimuth of the
+  strut axis's horizontal projection, which an axis error δ across the vertical turns by
+  ``δ / ‖proj‖`` (Eq. 18/19's geometry), so::
+
+      P = diag(σ_a², σ_a², σ_ψ²),   σ_ψ² = (σ_loc² + σ_node² sin² e) / ‖proj‖²
+
+  in H (rotation vector ε, q̂ = exp(ε) ⊗ q; e the strut's elevation, ``σ_node`` the reference
+  node's tilt error, which rotates the measured axis by δ × z).  The heading correction's slow
+  gain averages the localizer's white noise; ``σ_loc`` is its systematic per-axis part.
+* **Attitude, the paper's correction** (Eq. 12): Madgwick's step drives ``½‖f_g‖² + ½‖f_z‖²``
+  to its minimum; linearised about the truth with the attitude error φ (H frame),
+  ``f_g ≈ e_z × φ − a`` (a: the accelerometer's tilt error) and ``f_z ≈ φ × z − ε`` (ε: the
+  measured axis's error, localizer + the reference node's tilt δ × z).  The fixed point is the
+  least-squares ``φ* = A⁺ b`` with ``A = [[e_z]×; −[z]×]``, so ``P = A⁺ cov(b) A⁺ᵀ``
+  (:func:`paper_attitude_covariance`; the localisation pulls the tilt, so a raw accelerometer's
+  error is shared with the localizer's).
+* **ψ** (yaw-difference filter, Eq. 16–19): the filter's own P, plus the same systematic term at
+  both contacts (P averages white errors only)::
+
+      σ²_ψ = P + 2 (σ²_loc + σ²_node sin² e) / ‖proj‖²
+
+Both are capped at π² (no information) where the axis is near vertical.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .strut import Correction
+
+__all__ = [
+    "LOCALIZER_SIGMA",
+    "RAW_ACCEL_TILT",
+    "attitude_covariance",
+    "paper_attitude_covariance",
+    "strut_accuracy",
+    "upper_triangle",
+    "yaw_variance",
+]
+
+#: 1σ per axis (rad) of the shipped localizer's direction error on the node's own path:
+#: ``freesn eval filters`` measures z_meas 0.68° RMS (hard case, single strut) = 0.48° per axis
+LOCALIZER_SIGMA = math.radians(0.5)
+MAX_VAR = math.pi**2
+#: tilt error (rad) of an uncalibrated MPU6050: zero-g offset 1σ ≈ 20 mg (datasheet ±50 mg X/Y,
+#: ±80 mg Z taken as ≈3σ), atan(0.02) = 1.15°
+RAW_ACCEL_TILT = math.atan(0.02)
+
+
+def _axis_terms(z_h: tuple[float, float, float], loc: float, node: float) -> tuple[float, float]:
+    """``(‖proj‖², σ_loc² + σ_node² sin² e)`` of a strut axis ``z_h`` in H (need not be unit)."""
+    zx, zy, zz = z_h
+    n2 = zx * zx + zy * zy + zz * zz
+    if not n2 > 0.0:
+        return 0.0, loc * loc
+    m2 = (zx * zx + zy * zy) / n2
+    return m2, loc * loc + node * node * (1.0 - m2)
+
+
+def attitude_covariance(
+    z_h: tuple[float, float, float],
+    accel_tilt: float,
+    loc: float = LOCALIZER_SIGMA,
+    node_tilt: float | None = None,
+) -> tuple[tuple[float, float, float], ...]:
+    """(3, 3) covariance (rad²) of the strut attitude error in H at axis ``z_h`` (module doc).
+
+    ``accel_tilt`` (rad): the strut accelerometer's tilt error; ``loc`` (rad): the localizer's
+    systematic per-axis error; ``node_tilt`` (rad): the reference node's tilt error (default
+    ``accel_tilt``, the same accelerometer type).
+    """
+    nt = accel_tilt if node_tilt is None else node_tilt
+    m2, per = _axis_terms(z_h, loc, nt)
+    s_psi = MAX_VAR if m2 <= per / MAX_VAR else min(per / m2, MAX_VAR)
+    a2 = accel_tilt * accel_tilt
+    return ((a2, 0.0, 0.0), (0.0, a2, 0.0), (0.0, 0.0, s_psi))
+
+
+def _skew(v: tuple[float, float, float]) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def paper_attitude_covariance(
+    z_h: tuple[float, float, float],
+    accel_tilt: float,
+    loc: float = LOCALIZER_SIGMA,
+    node_tilt: float | None = None,
+) -> tuple[tuple[float, float, float], ...]:
+    """(3, 3) covariance (rad²) of the Eq. 12 strut filter's attitude error in H at axis ``z_h``
+    (the fixed point of the module docstring; arguments as :func:`attitude_covariance`)."""
+    nt = accel_tilt if node_tilt is None else node_tilt
+    z = np.asarray(z_h, dtype=np.float64)
+    z = z / np.linalg.norm(z)
+    ph = np.diag([1.0, 1.0, 0.0])  # tilts are rotations about horizontal axes
+    zx = _skew((float(z[0]), float(z[1]), float(z[2])))
+    a = np.vstack([_skew((0.0, 0.0, 1.0)), -zx])
+    cov_b = np.zeros((6, 6))
+    cov_b[:3, :3] = accel_tilt**2 * ph
+    cov_b[3:, 3:] = loc**2 * (np.eye(3) - np.outer(z, z)) + nt**2 * (zx @ ph @ zx.T)
+    k = np.linalg.pinv(a)
+    p = k @ cov_b @ k.T
+    p = 0.5 * (p + p.T)
+    return tuple((float(r[0]), float(r[1]), float(r[2])) for r in p)
+
+
+def yaw_variance(
+    kf_variance: float,
+    z_h: tuple[float, float, float],
+    loc: float = LOCALIZER_SIGMA,
+    node_tilt: float = 0.0,
+    max_var: float = MAX_VAR,
+) -> float:
+    """ψ variance (rad²): the yaw filter's P plus the systematic part of both contacts at axis
+    ``z_h`` (either node's H: both are level, the elevation is the same)."""
+    m2, per = _axis_terms(z_h, loc, node_tilt)
+    if m2 <= 2.0 * per / max_var or not kf_variance >= 0.0:
+        return max_var
+    return float(min(kf_variance + 2.0 * per / m2, max_var))
+
+
+Sym6 = tuple[float, float, float, float, float, float]
+
+
+def upper_triangle(p: tuple[tuple[float, float, float], ...]) -> Sym6:
+    """``(xx, xy, xz, yy, yz, zz)`` of a symmetric 3×3 (the wire order of ``q_h_s_cov``)."""
+    return (p[0][0], p[0][1], p[0][2], p[1][1], p[1][2], p[2][2])
+
+
+def strut_accuracy(
+    q_h_s: tuple[float, float, float, float],
+    accel_tilt: float,
+    yaw_kf_variance: float | None,
+    correction: Correction = Correction.HEADING,
+    loc: float = LOCALIZER_SIGMA,
+) -> tuple[Sym6, float | None]:
+    """``(q_h_s_cov upper triangle, yaw_var or None)`` for a ``StrutReport`` (module doc).
+
+    ``accel_tilt`` (rad): the accelerometers' tilt error (:data:`RAW_ACCEL_TILT` for a raw part;
+    a calibrated one: its residual bias over g, e.g. :attr:`~.bias.AccelNormBias.sigma_bias`);
+    ``yaw_kf_variance``: the yaw filter's P (None when ψ is not estimated); ``correction``: the
+    strut filter's (:func:`attitude_covariance` or :func:`paper_attitude_covariance`).
+    """
+    w, x, y, z = q_h_s
+    z_h = (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
+    model = attitude_covariance if correction is Correction.HEADING else paper_attitude_covariance
+    cov = upper_triangle(model(z_h, accel_tilt, loc))
+    yv = None if yaw_kf_variance is None else yaw_variance(yaw_kf_variance, z_h, loc, accel_tilt)
+    return cov, yv
