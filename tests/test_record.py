@@ -193,8 +193,10 @@ def test_fig9_recording_channels_counts_and_exact_replay(tmp_path: Path, capsys:
         assert counts[t] == runs, (t, counts[t], runs)
     rx_topics = {f"/coordinator/rx/{k}" for k in rx}  # and not the live view's channels
     assert set(counts) == rx_topics | set(per_fusion) | {"/coordinator/tick"}
-    # 20 Hz ticks while the coordinator ran (it starts with the run, after the field tables)
-    assert abs(counts["/coordinator/tick"] - 20.0 * swarm["sim_time_s"]) <= 3
+    # 20 Hz ticks while the coordinator ran: it starts with the run, after the field tables
+    # (up to ~0.4 s, 8 ticks, late), and the recording ends where the evaluation did
+    ticks = counts["/coordinator/tick"] - 20.0 * swarm["sim_time_s"]
+    assert -8.0 <= ticks <= 3.0, ticks
 
     rc = main(["replay", str(path), "--json"])
     res = json.loads(capsys.readouterr().out)

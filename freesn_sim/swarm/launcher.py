@@ -345,6 +345,11 @@ class Swarm:
         return self._motions_task is not None and self._motions_task.done()
 
     async def teardown(self) -> None:
+        if self.tools is not None:
+            # first: the recording ends where the run's evaluation did (stopping the agents
+            # lets the coordinator tick, and fuse, once more)
+            await self.tools.close()
+            self.tools = None
         if self._motions_task is not None:
             if not self._motions_task.done():
                 self._motions_task.cancel()
@@ -357,8 +362,6 @@ class Swarm:
         for a in list(self.agents):
             await self.stop_agent(a)
         await self.stop_coordinator()
-        if self.tools is not None:
-            await self.tools.close()
         self._world_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await self._world_task
