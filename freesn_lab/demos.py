@@ -40,7 +40,8 @@ from freesn_agent.control.hinge import HingeGains, HingeGang, HingeTurn
 from freesn_agent.frames import tangent_basis
 from freesn_agent.ids import Side
 from freesn_coordinator.library import Behaviour, Mapping, Task, load_behaviour, match
-from freesn_coordinator.topology import Topology
+
+from .fusion.filterbank import world_topology
 
 F64 = NDArray[np.float64]
 Edge = tuple[int, int | None, int | None]  # (strut_id, lower node, upper node)
@@ -195,26 +196,12 @@ def connector_separation(world: Any) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, worst))))
 
 
-def true_topology(world: Any) -> Topology:
-    """The topology 𝔾 of the world's true attachments (lower node → upper node, free ends as
-    virtual nodes), as the coordinator keeps it."""
-    topo = Topology()
-    for nid in world.node_ids:
-        topo.add_node(nid)
-    for sid in world.strut_ids:
-        for side in Side:
-            nid = world.connection(sid, side)
-            if nid is not None:
-                topo.connect(sid, side, nid)
-    return topo
-
-
 def _edges(world: Any) -> list[Edge]:
     return sorted(world.edges(), key=lambda e: e[0])
 
 
 def _mapping(behaviour: Behaviour, world: Any, nodes: dict[str, int] | None) -> Mapping:
-    found = match(behaviour, true_topology(world).graph)
+    found = match(behaviour, world_topology(world).graph)
     if not found:
         raise ValueError(f"behaviour {behaviour.name!r} does not match the scenario's topology")
     if nodes is None:
