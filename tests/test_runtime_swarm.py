@@ -26,6 +26,15 @@ def _swarm(**kw: Any) -> Swarm:
     return Swarm(SwarmOptions(scenario="fig9", **kw), localizer_factory=TruthLocalizer)
 
 
+def _struts_know(sw: Swarm) -> bool:
+    """Every edge of the coordinator's 𝔾 is also held by its strut's agent."""
+    edges = sw.coordinator.core.edges
+    return all(
+        sw.agents[pm.ModuleId.strut(sid)].core.sides[side].node == pm.ModuleId.node(e.node)
+        for (sid, side), e in edges.items()
+    )
+
+
 def test_kill_restart_agent_and_coordinator_with_hal_errors() -> None:
     async def main() -> dict[str, Any]:
         sw = _swarm(loss=0.1, seed=1, hal_fail_rate=0.02)  # seed 1: field tables shared
@@ -49,6 +58,10 @@ def test_kill_restart_agent_and_coordinator_with_hal_errors() -> None:
             # restart it (new boot epoch, fresh state): re-integrated
             await sw.start_agent("node", 3)
             out["t_back"] = await sw.wait_for(sw.done, 30.0)
+            # the struts learn their attachments from AttachSide (acked, retried); a coordinator
+            # that dies with one still on its way leaves a claim it cannot verify, which is held
+            # and then re-identified (a broadcast): restart it once every strut knows
+            out["t_settled"] = await sw.wait_for(lambda: _struts_know(sw), 5.0)
 
             # restart the coordinator on the same address: recovery from reports, no broadcast
             await sw.stop_coordinator()
@@ -75,6 +88,7 @@ def test_kill_restart_agent_and_coordinator_with_hal_errors() -> None:
     assert all(n != 3 for n in r["edges_without_3"].values())
     assert (2, Side.LOWER) not in r["edges_without_3"]  # strut 2's lower side was on node 3
     assert r["t_back"] is not None and r["t_back"] < 25.0
+    assert r["t_settled"] is not None
     assert r["t_recover"] is not None and r["t_recover"] <= 5.0
     assert r["broadcasts_after_restart"] == 0
     assert r["sources"] == {pm.EdgeSource.RECOVERED}
