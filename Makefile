@@ -18,7 +18,7 @@ $(STAMP_RUN): pyproject.toml | $(BIN)/python
 
 # Everything the whole test suite needs (sim, train with CPU torch, dev tools).
 $(STAMP_ALL): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[sim,train,dev,hw,viz,physics]'
+	$(BIN)/pip install --quiet -e '.[sim,train,dev,hw,viz,physics,zenoh]'
 	touch $@ $(STAMP_RUN)
 
 demo: $(STAMP_RUN)

@@ -17,15 +17,16 @@ import tomllib
 from collections.abc import Iterable
 from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any
-
-import numpy as np
-from numpy.typing import NDArray
+from typing import TYPE_CHECKING, Any
 
 from .errors import ConfigError
 from .ids import Side
 
-F64 = NDArray[np.float64]
+if TYPE_CHECKING:  # numpy is imported where a vector is read, so `--help` stays light
+    import numpy as np
+    from numpy.typing import NDArray
+
+    F64 = NDArray[np.float64]
 
 #: tolerance on |v| = 1 for unit vectors given in a file
 UNIT_TOL = 1e-3
@@ -166,12 +167,16 @@ class Checker:
         return None if v is None else self.string(v, path)
 
     def vector(self, v: Any, path: str, n: int = 3) -> F64:
+        import numpy as np
+
         if not isinstance(v, list) or len(v) != n:
             raise self.err(path, f"must be a list of {n} numbers, got {v!r}")
         return np.array([self.number(x, join(path, i)) for i, x in enumerate(v)])
 
     def unit(self, v: Any, path: str) -> F64:
         """A 3-vector on the unit sphere (within :data:`UNIT_TOL`), returned normalised."""
+        import numpy as np
+
         u = self.vector(v, path)
         n = float(np.linalg.norm(u))
         if abs(n - 1.0) > UNIT_TOL:

@@ -15,12 +15,11 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import secrets
 from typing import Any
 
 from freesn_agent.errors import ConfigError
 
-from .status_cli import add_client_arguments, collect_snapshot, default_bind
+from .status_cli import add_client_arguments, client_transport, collect_snapshot, open_client
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,28 +33,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wait", action="store_true", help="with NAME: wait until it ends")
 
 
+def _where(addr: tuple[str, int], transport: Any) -> str:
+    return (
+        "through the Zenoh router"
+        if transport is not None
+        else f"--coordinator {addr[0]}:{addr[1]}"
+    )
+
+
 async def _session(
-    addr: tuple[str, int], key: Any, bind: tuple[str, int] | None
+    addr: tuple[str, int], key: Any, bind: tuple[str, int] | None, transport: Any = None
 ) -> tuple[Any, Any, Any]:
     from protocol import messages as pm
-    from protocol.aio import open_endpoint
-    from protocol.link import Link
-    from protocol.signing import wall_clock_epoch
 
-    me = pm.ModuleId.client(secrets.randbelow(pm.NUM_MAX + 1))
-    loop = asyncio.get_running_loop()
-    link = Link(me, key, wall_clock_epoch(), now=loop.time())
-    ep = await open_endpoint(link, bind or default_bind(addr), clock=loop.time)
-    return ep, loop, pm.ModuleId.coordinator()
+    ep = await open_client(addr, key, bind, transport)
+    return ep, asyncio.get_running_loop(), pm.ModuleId.coordinator()
 
 
 async def send_behave(
-    addr: tuple[str, int], key: Any, msg: Any, wait_s: float = 3.0, bind: Any = None
+    addr: tuple[str, int],
+    key: Any,
+    msg: Any,
+    wait_s: float = 3.0,
+    bind: Any = None,
+    transport: Any = None,
 ) -> Any:
     """Send one ``Behave`` and return the coordinator's :class:`CommandAck`."""
     from protocol.link import CommandAcked, CommandFailed
 
-    ep, loop, coord = await _session(addr, key, bind)
+    ep, loop, coord = await _session(addr, key, bind, transport)
     try:
         ep.send(msg, addr, coord)
         deadline = loop.time() + wait_s
@@ -71,21 +77,21 @@ async def send_behave(
     finally:
         ep.close()
         await ep.wait_closed()
-    raise ConfigError(f"--coordinator {addr[0]}:{addr[1]}: no ack in {wait_s} s")
+    raise ConfigError(f"{_where(addr, transport)}: no ack in {wait_s} s")
 
 
 async def fetch_behaviours(
-    addr: tuple[str, int], key: Any, wait_s: float = 3.0, bind: Any = None
+    addr: tuple[str, int], key: Any, wait_s: float = 3.0, bind: Any = None, transport: Any = None
 ) -> list[Any]:
     """The ``BehaviourState`` records of one status snapshot."""
-    ep, _loop, _coord = await _session(addr, key, bind)
+    ep, _loop, _coord = await _session(addr, key, bind, transport)
     try:
         col = await collect_snapshot(ep, addr, wait_s)
     finally:
         ep.close()
         await ep.wait_closed()
     if not col.done:
-        raise ConfigError(f"--coordinator {addr[0]}:{addr[1]}: no complete answer in {wait_s} s")
+        raise ConfigError(f"{_where(addr, transport)}: no complete answer in {wait_s} s")
     return list(col.merged().behaviours)
 
 
@@ -107,8 +113,9 @@ def run(args: argparse.Namespace) -> int:
     addr = parse_addr(args.coordinator, "--coordinator")
     key = load_key(args.key)
     bind = parse_addr(args.bind, "--bind") if args.bind else None
+    tr = client_transport(args)
     if args.list:
-        rows = _rows(asyncio.run(fetch_behaviours(addr, key, args.timeout, bind)))
+        rows = _rows(asyncio.run(fetch_behaviours(addr, key, args.timeout, bind, tr)))
         print(json.dumps(rows, indent=2) if args.json else "\n".join(format_behaviours(rows)))
         return 0
     if args.stop:
@@ -119,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         msg = pm.Behave(0, pm.BehaveAction.START, args.name, args.mapping - 1)
     else:
         raise ConfigError("freesn behave: give NAME, --stop or --list")
-    ack = asyncio.run(send_behave(addr, key, msg, args.timeout, bind))
+    ack = asyncio.run(send_behave(addr, key, msg, args.timeout, bind, tr))
     ok = ack.status is pm.AckStatus.OK
     if args.json and not args.wait:
         print(json.dumps({"status": ack.status.name, "detail": ack.detail}))
@@ -127,14 +134,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"{ack.status.name}: {ack.detail}")
     if not ok or not args.wait or args.stop:
         return 0 if ok else 1
-    return asyncio.run(_wait(addr, key, args.name, args.timeout, bind, args.json))
+    return asyncio.run(_wait(addr, key, args.name, args.timeout, bind, args.json, tr))
 
 
-async def _wait(addr: Any, key: Any, name: str, answer_s: float, bind: Any, as_json: bool) -> int:
+async def _wait(
+    addr: Any, key: Any, name: str, answer_s: float, bind: Any, as_json: bool, transport: Any = None
+) -> int:
     from .behave import format_behaviours
 
     while True:
-        states = await fetch_behaviours(addr, key, answer_s, bind)
+        states = await fetch_behaviours(addr, key, answer_s, bind, transport)
         run = next((s for s in states if s.name == name and s.phase.name != "MATCHES"), None)
         if run is not None and run.phase.name != "RUNNING":
             rows = _rows([run])

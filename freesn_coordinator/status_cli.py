@@ -43,7 +43,12 @@ from freesn_agent.errors import ConfigError
 
 
 def add_client_arguments(p: argparse.ArgumentParser) -> None:
-    """The options of a client that talks to the coordinator (``freesn status``, ``behave``)."""
+    """The options of a client that talks to the coordinator (``freesn status``, ``behave``):
+    where, the key, the timeout, the bind address and the carrier (``--transport`` /
+    ``--router``, SPEC.md section 1.1: over Zenoh the coordinator is reached by its module id
+    through the router, and ``--coordinator`` / ``--bind`` are not used)."""
+    from freesn_agent.transport_config import add_transport_arguments
+
     p.add_argument("--coordinator", default="127.0.0.1:7600", help="host:port")
     p.add_argument("--key", required=True, help="swarm key file")
     p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for an answer")
@@ -52,6 +57,42 @@ def add_client_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="local address to bind (default: the one that routes to the coordinator)",
     )
+    add_transport_arguments(p)
+
+
+def client_transport(args: argparse.Namespace) -> Any:
+    """The transport ``--transport`` / ``--router`` ask for (None: UDP); ``ConfigError`` for a
+    Zenoh peer with nothing to connect to, or a missing ``eclipse-zenoh``."""
+    from freesn_agent.transport_config import TransportConfig, with_arguments
+
+    tc = with_arguments(TransportConfig(source="--transport"), args)
+    if tc.kind == "udp":
+        return None
+    if tc.router is None:
+        raise ConfigError('--transport zenoh: give the Zenoh router, --router "tcp/HOST:7447"')
+    return tc.build()
+
+
+async def open_client(
+    addr: tuple[str, int],
+    key: Any,
+    bind: tuple[str, int] | None = None,
+    transport: Any = None,
+    client: int | None = None,
+) -> Any:
+    """A signed CLIENT endpoint (id ``client``, default a fresh random one; a fresh epoch) for
+    talking to the coordinator at ``addr``: bound at ``bind`` (default :func:`default_bind`)
+    over UDP, or on ``transport``."""
+    from protocol import messages as pm
+    from protocol.aio import open_endpoint
+    from protocol.link import Link
+    from protocol.signing import wall_clock_epoch
+
+    me = pm.ModuleId.client(client if client is not None else secrets.randbelow(pm.NUM_MAX + 1))
+    loop = asyncio.get_running_loop()
+    link = Link(me, key, wall_clock_epoch(), now=loop.time())
+    local = ("127.0.0.1", 0) if transport is not None else bind or default_bind(addr)
+    return await open_endpoint(link, local, clock=loop.time, transport=transport)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -176,27 +217,25 @@ async def query(
     wait_s: float = 3.0,
     client: int | None = None,
     bind: tuple[str, int] | None = None,
+    transport: Any = None,
 ) -> dict[str, Any]:
     """One status snapshot as a dict: ``modules``, ``edges``, ``behaviours``, ``poses``,
     ``root``, ``coordinator_link_drops``.  :class:`StatusError` if no complete authentic
-    answer came within ``wait_s`` seconds."""
-    from protocol import messages as pm
-    from protocol.aio import open_endpoint
+    answer came within ``wait_s`` seconds.  ``transport``: see :func:`open_client`."""
     from protocol.errors import DROP_REASONS
-    from protocol.link import Link
-    from protocol.signing import wall_clock_epoch
 
-    me = pm.ModuleId.client(client if client is not None else secrets.randbelow(pm.NUM_MAX + 1))
-    loop = asyncio.get_running_loop()
-    link = Link(me, key, wall_clock_epoch(), now=loop.time())
-    ep = await open_endpoint(link, bind or default_bind(addr), clock=loop.time)
+    ep = await open_client(addr, key, bind, transport, client)
     try:
         col = await collect_snapshot(ep, addr, wait_s)
-        drops = dict(zip(DROP_REASONS, link.drops(), strict=False))
+        drops = dict(zip(DROP_REASONS, ep.link.drops(), strict=False))
     finally:
         ep.close()
         await ep.wait_closed()
-    where = f"--coordinator {addr[0]}:{addr[1]}"
+    where = (
+        "through the Zenoh router"
+        if transport is not None
+        else f"--coordinator {addr[0]}:{addr[1]}"
+    )
     if not col.done:
         if col.chunks:
             raise StatusError(
@@ -211,6 +250,13 @@ async def query(
                 "not_authentic",
                 f"{where}: {bad} answers not authentic ({', '.join(KEY_REASONS)}): wrong key? "
                 f"--key has fingerprint {fp}; the coordinator logs its own at start",
+            )
+        if transport is not None:  # no ICMP to tell silence apart: what to check
+            raise StatusError(
+                "no_answer",
+                f"{where}: no answer in {wait_s} s: is the coordinator connected to this "
+                f"router, with the same transport.prefix, and is --key (fingerprint {fp}) the "
+                "swarm's key?",
             )
         if not col.chunks and not bad and not _listening(addr, bind or default_bind(addr)):
             raise StatusError(
@@ -367,16 +413,17 @@ def run(args: argparse.Namespace) -> int:
     addr = parse_addr(args.coordinator, "--coordinator")
     key = load_key(args.key)
     bind = parse_addr(args.bind, "--bind") if args.bind else None
+    transport = client_transport(args)
     if args.watch and not args.interval > 0:
         raise ConfigError(f"--interval: must be > 0, got {args.interval}")
-    where = f"{addr[0]}:{addr[1]}"
+    where = f"via {args.router}" if transport is not None else f"{addr[0]}:{addr[1]}"
     views = 0
     ok = True
     tty = sys.stdout.isatty()
     while True:
         t0 = time.monotonic()
         try:
-            st = asyncio.run(query(addr, key, args.timeout, bind=bind))
+            st = asyncio.run(query(addr, key, args.timeout, bind=bind, transport=transport))
             text = json.dumps(st, indent=None if args.watch else 2) if args.json else None
         except StatusError as exc:
             if not args.watch:

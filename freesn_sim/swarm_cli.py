@@ -84,6 +84,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the agents in N worker processes (real UDP between processes, the world and "
         "the coordinator in this one; always real time)",
     )
+    p.add_argument(
+        "--transport",
+        choices=("udp", "zenoh"),
+        default="udp",
+        help="carrier of the datagrams: udp (default) or zenoh (two Zenoh peers on loopback TCP, "
+        "the coordinator on one, the agents on the other; the 'zenoh' extra; needs --realtime)",
+    )
     add_tool_arguments(
         p, "record the coordinator's datagrams, ticks and estimates and the truth (MCAP)"
     )
@@ -113,7 +120,11 @@ class StatusHint:
     def __call__(self, service: Any) -> None:
         write_key_file(self.key_path, service.key)
         host, port = service.endpoint.local_addr[:2]
-        self.command = f"freesn status --coordinator {host}:{port} --key {self.key_path}"
+        listen = getattr(service.transport, "listen", None)
+        if host == "zenoh" and listen:  # a client reaches the coordinator's Zenoh peer
+            self.command = f"freesn status --router {listen[0]} --key {self.key_path}"
+        else:
+            self.command = f"freesn status --coordinator {host}:{port} --key {self.key_path}"
         print(f"freesn: while it runs: {self.command}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
@@ -136,6 +147,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--copies: >= 1 and --workers: >= 0, got {args.copies}, {args.workers}")
     if not args.duration > 0:
         raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    if args.transport == "zenoh" and not (args.realtime and args.workers == 0):
+        raise ConfigError(
+            "--transport zenoh: needs --realtime and no --workers (Zenoh delivers on its own "
+            "threads, which the virtual clock cannot wait for)"
+        )
     if args.viz is not None and not 0 <= args.viz <= 65535:
         raise ConfigError(f"--viz: a TCP port 0..65535, got {args.viz}")
     opts = SwarmOptions(
@@ -155,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
         motions=not args.no_motions,
         behaviour=args.behaviour,
         calibrate_imu=args.calibrate_imu,
+        transport=args.transport,
     )
     hint = StatusHint(args.status_key) if args.realtime else None
     opts.on_coordinator = hint

@@ -92,7 +92,9 @@ class BehaviourDriver:
 
     async def start(self, now: float) -> None:
         """Send ``Behave START`` from a signed operator endpoint."""
-        self.operator = Operator(self.swarm.key, self._address_of, num=8)
+        self.operator = Operator(
+            self.swarm.key, self._address_of, num=8, transport=self.swarm.client_transport
+        )
         await self.operator.start()
         self.mapping_index = self._choose_mapping()
         msg = pm.Behave(0, pm.BehaveAction.START, self.name, self.mapping_index)

@@ -76,6 +76,11 @@ class SwarmOptions:
     #: every module's IMU calibrated before the run, as a lab would (``freesn calibrate imu``
     #: on a twin of its chip, :func:`.chips.factory_imu_calibration`); False: raw MPU6050s
     calibrate_imu: bool = False
+    #: what carries the datagrams: "udp" (loopback sockets) or "zenoh" (two Zenoh peers on
+    #: loopback TCP, the coordinator on one and every agent and operator on the other; the
+    #: ``zenoh`` extra, real time only: Zenoh delivers on its own threads, outside the virtual
+    #: clock's reach)
+    transport: str = "udp"
 
 
 def default_cache_dir() -> str:
@@ -98,7 +103,16 @@ class Swarm:
 
         from ..scenario import load_scenario
 
+        if opts.transport not in ("udp", "zenoh"):
+            raise ValueError(f"transport {opts.transport!r}: expected 'udp' or 'zenoh'")
+        if opts.transport == "zenoh" and not opts.realtime:
+            raise ValueError(
+                "--transport zenoh needs --realtime: Zenoh delivers datagrams on its own "
+                "threads, which the virtual clock cannot wait for"
+            )
         self.opts = opts
+        #: the Zenoh transports (coordinator's, everyone else's) or None for UDP; see setup()
+        self.zenoh: list[Any] | None = None
         self.scenario = (
             load_scenario(opts.scenario)
             if opts.copies <= 1
@@ -202,6 +216,8 @@ class Swarm:
                 else None
             ),
         )
+        if self.zenoh is not None:
+            rt.transport = self.zenoh[1]
         await rt.start()
         self.agents[me] = rt
         self._update_peers()
@@ -227,7 +243,11 @@ class Swarm:
 
         listen = getattr(self, "coordinator_addr", ("127.0.0.1", 0))
         self.coordinator = CoordinatorService(
-            self.key, self._epoch(pm.ModuleId.coordinator()), listen, faults=self._faults(0xFFF)
+            self.key,
+            self._epoch(pm.ModuleId.coordinator()),
+            listen,
+            faults=self._faults(0xFFF),
+            transport=None if self.zenoh is None else self.zenoh[0],
         )
         await self.coordinator.start()
         self.coordinator_addr = self.coordinator.endpoint.local_addr
@@ -301,6 +321,12 @@ class Swarm:
         self._cpu_run0 = time.process_time()
         self._cpu_prep = self._cpu_run0 - cpu0
         self.t_start = loop.time()
+        if self.opts.transport == "zenoh":
+            from protocol.transport_zenoh import loopback_transports
+
+            # the default key prefix, so `freesn status --router` reaches it (the two peers
+            # connect only to each other: multicast scouting is off)
+            self.zenoh = loopback_transports(2, "freesn")
         self._world_task = asyncio.create_task(self._world_loop())
         await self.start_coordinator()
         self.start_tools()
@@ -322,6 +348,11 @@ class Swarm:
             await asyncio.sleep(poll)
         return loop.time() - t0 if predicate() else None
 
+    @property
+    def client_transport(self) -> Any:
+        """What an operator's endpoint opens on (None: UDP; the agents' Zenoh peer)."""
+        return None if self.zenoh is None else self.zenoh[1]
+
     def agent_address(self, m: pm.ModuleId) -> tuple[str, int]:
         """Module ``m``'s agent's UDP address (the workers' swarm overrides it)."""
         ep = self.agents[m].endpoint
@@ -332,7 +363,12 @@ class Swarm:
         """Play the scenario's motions (commands through a signed operator client)."""
         loop = asyncio.get_running_loop()
 
-        self.operator = Operator(self.key, self.agent_address, faults=self._faults(0xFFE))
+        self.operator = Operator(
+            self.key,
+            self.agent_address,
+            faults=self._faults(0xFFE),
+            transport=self.client_transport,
+        )
         await self.operator.start()
         self.player = MotionPlayer(self, self.operator, self.t_start)
         self.t_motions = loop.time()

@@ -44,11 +44,13 @@ class Operator:
         address_of: Any,
         num: int = 7,
         faults: FaultConfig | None = None,
+        transport: Any = None,
     ) -> None:
         self.me = pm.ModuleId.client(num)
         self.key = key
         self.address_of = address_of
         self.faults = faults
+        self.transport = transport  # None: UDP (protocol.transport); or a Zenoh transport
         self.endpoint: Endpoint | None = None
         self.acks: dict[int, Outcome] = {}
         self.sent: list[tuple[float, pm.ModuleId, pm.Message]] = []
@@ -59,7 +61,12 @@ class Operator:
         loop = asyncio.get_running_loop()
         link = Link(self.me, self.key, wall_clock_epoch(), now=loop.time())
         self.endpoint = await open_endpoint(
-            link, ("127.0.0.1", 0), clock=loop.time, faults=self.faults, name=str(self.me)
+            link,
+            ("127.0.0.1", 0),
+            clock=loop.time,
+            faults=self.faults,
+            name=str(self.me),
+            transport=self.transport,
         )
         self._task = asyncio.create_task(self._pump())
 
