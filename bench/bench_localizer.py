@@ -15,6 +15,8 @@ reference machine is shared), so ``numpy_over_onnxruntime`` is a same-run ratio.
   ``cold_iid_with_search``: the cold frames again with the residual search after the refinement
   (``freesn_agent.localizer.residual``: what ``refine = true`` runs on a node); ``twelve_arrays``:
   cold frames of 12 arrays on a node, refinement without and with the search;
+* ``cold_split``: where a cold one-array frame's time goes — features, network, post-processing
+  (threshold, Eq. 3–5, NMS) and refinement, each timed alone on the same frames (onnxruntime);
 * ``table_lm``: the physics baseline of the evaluation (no network), for scale.
 
 Budget (docs/ARCHITECTURE.md, issue 14): pipeline ≥ 1,000 frames/s on one core, p99 ≤ 2 ms; the
@@ -32,6 +34,7 @@ import numpy as np
 from freesn_agent.localizer.features import features
 from freesn_agent.localizer.model import Localizer
 from freesn_agent.localizer.options import DEFAULT_RESPONSE
+from freesn_agent.localizer.postprocess import decode
 from freesn_agent.localizer.refine import Refiner, RefineSettings
 from freesn_agent.localizer.residual import ResidualSearch
 from freesn_agent.localizer.response_model import ResponseModel
@@ -140,6 +143,25 @@ def run() -> dict[str, Any]:
             },
             "stream_over_network": round(float(warm.mean() / net.mean()), 3),
         }
+    # ---- the cold pipeline's parts, each alone on the same one-array frames
+    loc = Localizer.load(threads=1, backend="onnxruntime")
+    refiner = Refiner(model, replace(base, warm_deg=0.0))
+    x1 = [(features(f[0][None], f[1][None], loc.norm)[0],) for f in one]
+    alive1 = [~f[1] & np.isfinite(f[0]).all(axis=1) for f in one]
+    raw1 = [(loc.engine.run(x[0])[0], loc.threshold, loc.min_angle) for x in x1]
+    det1 = [decode(*r) for r in raw1]
+    parts = {
+        "features": _cpu(lambda r, d: features(r[None], d[None], loc.norm), one),
+        "network": _cpu(loc.engine.run, x1),
+        "postprocess": _cpu(decode, raw1),
+        "refinement": _cpu(
+            refiner.refine, [(f[0], a, d) for f, a, d in zip(one, alive1, det1, strict=True)]
+        ),
+    }
+    out["cold_split"] = {
+        **{k: round(1e3 * float(v.mean()), 4) for k, v in parts.items()},
+        "unit": "ms per frame (mean, process CPU)",
+    }
     # ---- 12 arrays on a node, cold frames: refinement without / with the residual search
     with _icosahedral_positions():
         d12 = case(

@@ -17,7 +17,13 @@ in process CPU time (the machine is shared), each with the path it replaced in t
 * ``mpu6050``: one chip read with its normals drawn 64 reads at a time against one draw per read;
 * ``world_process_cores``: the sum at the swarm's rates (world and snapshots at 50 Hz, every
   node's field at 20 Hz) while identifying and at rest — the world's share of the cores, without
-  the coordinator (the agents run elsewhere).
+  the coordinator (the agents run elsewhere);
+* ``node_frames``: the agents' side — a node's magnetometer frame path
+  (``NodeCore.on_magnetometers``: localizer, tracker, decoders, report) replayed from a recorded
+  fig9 run (every node's frames and the identification requests it received, in order, through a
+  fresh :class:`~freesn_agent.node.NodeCore` per node), CPU µs per frame, split into the
+  localizer (features + network + NMS), the tracker and the rest; every replay must decode the
+  same tracks as the recorded run (``decoded_as_recorded``).
 """
 
 from __future__ import annotations
@@ -25,6 +31,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 COPIES = int(os.environ.get("FREESN_BENCH_SCALE_COPIES", "10"))
@@ -175,7 +182,126 @@ def mpu_cost(n: int = 20000) -> dict[str, Any]:
     return out
 
 
+Decoded = dict[int, list[tuple[int, int, str]]]  # node -> [(track, strut, side)]
+
+
+@dataclass
+class NodeLog:
+    """What the nodes of a swarm run were given and what they decoded: per node, in order,
+    ``(now, "frame", readings (42, 3))`` and ``(now, "message", (src, msg))`` (the
+    identification requests and track assignments it obeyed); the swarm's bit-frame format."""
+
+    inputs: dict[int, list[tuple[float, str, Any]]]
+    fmt: Any
+    decoded: Decoded
+
+
+def record_node_frames(duration: float = 30.0) -> NodeLog:
+    """Record every node's inputs in a fig9 swarm run (one copy, seed 0)."""
+    import numpy as np
+
+    from freesn_agent.node import NodeCore
+    from freesn_sim.swarm import SwarmOptions, run_swarm
+    from protocol import messages as pm
+
+    inputs: dict[int, list[tuple[float, str, Any]]] = {}
+    cores: dict[int, NodeCore] = {}
+    on_mag, on_msg = NodeCore.on_magnetometers, NodeCore.on_message
+
+    def mag(self: NodeCore, now: float, b_m: Any) -> None:
+        cores[self.node_id] = self
+        inputs.setdefault(self.node_id, []).append((now, "frame", np.array(b_m, dtype=float)))
+        on_mag(self, now, b_m)
+
+    def msg(self: NodeCore, now: float, src: Any, m: Any) -> Any:
+        if isinstance(m, pm.IdentifyRequest | pm.AssignTrack):
+            inputs.setdefault(self.node_id, []).append((now, "message", (src, m)))
+        return on_msg(self, now, src, m)
+
+    NodeCore.on_magnetometers, NodeCore.on_message = mag, msg  # type: ignore[method-assign,assignment]
+    try:
+        run_swarm(SwarmOptions(scenario="fig9", duration=duration, stop_when_done=False, seed=0))
+    finally:
+        NodeCore.on_magnetometers, NodeCore.on_message = on_mag, on_msg  # type: ignore[method-assign]
+    decoded = {n: [(t, s, d.name) for _t, t, s, d in c.decoded] for n, c in cores.items()}
+    return NodeLog(inputs, next(iter(cores.values())).fmt, decoded)
+
+
+class _Timed:
+    """Forwards to ``inner``; :meth:`call` runs ``inner.<name>`` and adds its CPU time."""
+
+    def __init__(self, inner: Any, acc: list[float], name: str) -> None:
+        self._inner, self._acc, self._name = inner, acc, name
+
+    def __getattr__(self, k: str) -> Any:
+        return getattr(self._inner, k)
+
+    def call(self, *a: Any) -> Any:
+        t0 = time.process_time()
+        try:
+            return getattr(self._inner, self._name)(*a)
+        finally:
+            self._acc[0] += time.process_time() - t0
+
+
+def replay_node_frames(log: NodeLog, localizer: Any, tracker: Any = None) -> dict[str, Any]:
+    """Replay a :class:`NodeLog` through fresh node cores; CPU µs per frame, total and the
+    localizer's and tracker's shares (each timed inside the frame), and what was decoded.
+    ``tracker``: a factory for the cores' trackers (default: the node's own)."""
+    from freesn_agent.node import NodeCore
+
+    t_loc, t_trk = [0.0], [0.0]
+    frames, total = 0, 0.0
+    decoded: Decoded = {}
+    for node, items in sorted(log.inputs.items()):
+        loc = _Timed(localizer, t_loc, "locate")
+        loc.locate = loc.call  # type: ignore[attr-defined]
+        core = NodeCore(node, loc, log.fmt, decode_unknown=False)
+        trk = _Timed(core.tracker if tracker is None else tracker(), t_trk, "update")
+        trk.update = trk.call  # type: ignore[attr-defined]
+        core.tracker = trk  # type: ignore[assignment]
+        core.start(items[0][0])
+        for now, kind, data in items:
+            if kind == "message":
+                core.on_message(now, *data)
+                continue
+            t0 = time.process_time()
+            core.on_magnetometers(now, data)
+            total += time.process_time() - t0
+            frames += 1
+            core.drain()
+        decoded[node] = [(t, s, side.name) for _t, t, s, side in core.decoded]
+    us = 1e6 / max(frames, 1)
+    return {
+        "frames": frames,
+        "us_per_frame": round(total * us, 1),
+        "localizer_us": round(t_loc[0] * us, 1),
+        "tracker_us": round(t_trk[0] * us, 1),
+        "rest_us": round((total - t_loc[0] - t_trk[0]) * us, 1),
+        "decoded": decoded,
+    }
+
+
+def node_frames() -> dict[str, Any]:
+    from freesn_agent.localizer.model import Localizer
+
+    log = record_node_frames(float(os.environ.get("FREESN_BENCH_NODE_FRAMES_S", "30")))
+    loc = Localizer.load(threads=1)
+    replay_node_frames(log, loc)  # warm-up
+    runs = [replay_node_frames(log, loc) for _ in range(3)]
+    best = min(runs, key=lambda r: r["us_per_frame"])
+    return {
+        **{k: v for k, v in best.items() if k != "decoded"},
+        "decoded_tracks": sum(len(v) for v in best["decoded"].values()),
+        "decoded_as_recorded": all(r["decoded"] == log.decoded for r in runs),
+        "note": "best of 3 replays, process CPU time; the localizer is the shipped model "
+        f"({loc.backend}, no refinement, as in freesn swarm)",
+    }
+
+
 def run() -> dict[str, Any]:
+    if os.environ.get("FREESN_BENCH_SCALE_ONLY") == "node_frames":
+        return {"node_frames": node_frames(), "load_average_1min": round(os.getloadavg()[0], 2)}
     w = _world()
     ws = world_step(w)
     swing = field_cost(w, rolling=False)
@@ -193,6 +319,7 @@ def run() -> dict[str, Any]:
         "field_rolling": roll,
         "snapshot": snap,
         "mpu6050": mpu_cost(),
+        "node_frames": node_frames(),
         "world_process_cores": {
             "identifying_before": cores(
                 ws["static_step_before_ms_est"], swing["before_ms_per_node"], snap["before_ms"]

@@ -2,7 +2,8 @@
 module's IMU calibration (``imu``: gyro bias at rest and the six-position accelerometer,
 :mod:`freesn_agent.calibrate_imu`).
 
-``node``:
+``node`` (``--shell KAPPA_SET``: the shell's response instead, with connectors attached —
+:mod:`freesn_agent.calibrate_shell`):
 
 Detach every connector (no strut magnet near the node), keep the node still, then run this on the
 node with its agent config (the agent itself stopped: the bus is the agent's).  It reads
@@ -51,6 +52,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--force", action="store_true", help="write even when a sensor's offset is implausible"
+    )
+    p.add_argument(
+        "--shell",
+        metavar="KAPPA_SET",
+        default=None,
+        help="node: instead of the offsets, self-calibrate the shell's response from frames "
+        "with connectors attached (freesn_agent.calibrate_shell); KAPPA_SET from python -m "
+        "freesn_lab.localizer.selfcal kappa-set",
     )
     add_imu_arguments(p)
 
@@ -142,5 +151,10 @@ def run(args: argparse.Namespace) -> int:
 
         return run_imu(args)
     cfg = load_agent_config(args.config)
+    if getattr(args, "shell", None):
+        from .calibrate_shell import calibrate_shell
+
+        calibrate_shell(cfg, args.shell, args.frames, args.hz, args.out)
+        return 0
     _, _, written = calibrate_node(cfg, args.frames, args.hz, args.out, args.force)
     return 0 if written else 2

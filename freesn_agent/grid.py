@@ -173,6 +173,15 @@ class SphericalGrid:
         return k.reshape(p.shape[:-1])
 
 
+_SITE_WEIGHTS = np.left_shift(np.int64(1), np.arange(42, dtype=np.int64))  # 2^m, m = 0 … 41
+
+
+def site_bits(mask: NDArray[np.bool_]) -> int:
+    """The 42-site mask ``(42,)`` bool as an integer with bit ``m`` set where ``mask[m]`` (the
+    reports' ``sensor_ok``): one dot product, no loop over the sites."""
+    return int(np.asarray(mask, dtype=np.int64) @ _SITE_WEIGHTS)
+
+
 def _icosahedron() -> F64:
     lat = np.arctan(0.5)
     verts = [np.array([0.0, 0.0, 1.0])]

@@ -31,7 +31,7 @@ from protocol import messages as pm
 
 from .filters.bias import RestGyroBias
 from .filters.node import NodeFilter, tilt_quat
-from .grid import grid
+from .grid import grid, site_bits
 from .health import CONTROL, ModuleHealth, may_control
 from .identify import (
     DEFAULT_FORMAT,
@@ -154,7 +154,7 @@ class NodeCore:
         """One 42-sensor frame (T, sensor frames; NaN rows = failed sensors)."""
         dead = np.asarray(~np.isfinite(b_m).all(axis=1), dtype=bool)
         self.health.bad_sensors = int(dead.sum())
-        self.sensor_ok = sum(1 << int(k) for k in np.flatnonzero(~dead))
+        self.sensor_ok = site_bits(~dead)
         if dead.any():
             self.health.faults |= int(pm.Fault.SENSOR)
         readings = np.where(dead[:, None], 0.0, b_m)

@@ -142,6 +142,7 @@ class BehaviourRunner:
         self.outbox: list[Out] = []
         self._matches: tuple[int, list[tuple[Behaviour, list[Mapping]]]] | None = None
         self._reports: dict[int, pm.StrutReport] = {}  # the latest StrutReport per strut
+        self._node_q: dict[int, tuple[float, ...]] = {}  # the latest q_h_n per node
 
     @classmethod
     def shipped(cls, next_id: Callable[[], int]) -> BehaviourRunner:
@@ -250,6 +251,10 @@ class BehaviourRunner:
             name = type(s.command).__name__
             self._fail(now, f"{peer} refused {name} ({ack.status.name}: {ack.detail})")
 
+    def on_node_report(self, now: float, node_id: int, rep: pm.NodeReport) -> None:
+        """The node's attitude (``q_h_n``): a hinge task with ``tip_max_deg`` watches it."""
+        self._node_q[node_id] = tuple(rep.q_h_n)
+
     def on_strut_report(self, now: float, strut_id: int, rep: pm.StrutReport) -> None:
         """Completions the strut reports (``StrutReport.done``)."""
         self._reports[strut_id] = rep
@@ -353,7 +358,7 @@ class BehaviourRunner:
         """One look at the step's hinge tasks: start the gang, send its next bursts; a failure's
         reason.  Members whose far side holds the same node turn one body (they share one
         remaining angle, :class:`~freesn_agent.control.hinge.HingeGang`)."""
-        qs, bodies, others = [], [], []
+        qs, bodies, others, vnodes = [], [], [], []
         for it in h.intents:
             if it.params.get("frame", "H") != "H":
                 return f"task {it.task_index}: a hinge in frame N is not supported by the runner"
@@ -366,6 +371,10 @@ class BehaviourRunner:
             qs.append(self._q_on(it.strut_id, node))
             bodies.append(far)
             others.append(far is not None)
+            vnodes.append(node)
+        nodes = [self._node_q.get(n) for n in vnodes]  # watched also mid-burst
+        if h.gang is not None and h.gang.watch(nodes):
+            return self._hinge_failure(h, vnodes)
         if any(q is None for q in qs) or now < h.busy_until:
             return ""
         if h.gang is None:
@@ -375,9 +384,10 @@ class BehaviourRunner:
                 turns.append(HingeTurn(
                     it.side, it.params["axis"], it.params.get("target"),
                     angle=it.params.get("angle"), other_attached=other, gains=gains,
+                    tip_max=it.params.get("tip_max"),
                 ))  # fmt: skip
             h.gang = HingeGang(turns, bodies)
-        for k, b in h.gang.poll(now, [q for q in qs if q is not None]):
+        for k, b in h.gang.poll(now, [q for q in qs if q is not None], nodes):
             it = h.intents[k]
             cmd = pm.WheelDrive(self._next_id(), b.side, b.left, b.right, b.duration)
             dst = pm.ModuleId.strut(it.strut_id)
@@ -385,9 +395,18 @@ class BehaviourRunner:
             self.outbox.append((dst, cmd))
             h.busy_until = max(h.busy_until, now + b.duration)
         if h.gang.phase.name == "FAILED":
-            k = next((i for i, t in enumerate(h.gang.turns) if t.failure), 0)
-            return f"task {h.intents[k].task_index}: {h.gang.failure}"
+            return self._hinge_failure(h, vnodes)
         return ""
+
+    @staticmethod
+    def _hinge_failure(h: _Hinges, vnodes: list[int]) -> str:
+        """The failed gang's reason: its failing task, and the node for a tipped one."""
+        assert h.gang is not None
+        k = next((i for i, t in enumerate(h.gang.turns) if t.failure), 0)
+        t = h.gang.turns[k]
+        why = f"task {h.intents[k].task_index}: {h.gang.failure}"
+        tipped = t.tip_max is not None and t.tilt > t.tip_max
+        return why + (f" (node {vnodes[k]})" if tipped else "")
 
     def _progress(self, run: _Run) -> str:
         seq = run.sequencer

@@ -279,6 +279,7 @@ class CoordinatorCore:
             self.registry.health(src, msg.health, msg.drops)
         elif isinstance(msg, pm.NodeReport) and src.kind == pm.ModuleKind.NODE:
             self._on_node_report(now, src.num, msg)
+            self.behave.on_node_report(now, src.num, msg)
         elif isinstance(msg, pm.BitStreamStart) and src.kind == pm.ModuleKind.STRUT:
             got = self.answers.setdefault((src.num, msg.side), {})
             got[msg.request_id] = now

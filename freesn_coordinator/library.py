@@ -8,7 +8,10 @@ and a sequence of parameterised meta-tasks.  The coordinator
    fits when its configuration is isomorphic to the group's graph, virtual nodes to free ends;
 2. **maps** behaviour modules to actual modules (:class:`Mapping`): node names to ``node_id``, strut
    names to ``strut_id`` *and direction*: a strut mounted the other way round has its sides swapped,
-   so "lower vehicle of s1" is sent to the side that is actually on the intended node;
+   so "lower vehicle of s1" is sent to the side that is actually on the intended node.  A
+   symmetric configuration fits in several ways; :func:`match` lists them in node order, and
+   :func:`toward` orders them by geometry when the file names its ``front`` (the nodes that
+   lead): first the mapping whose front is ahead along a requested travel direction;
 3. **sequences** the tasks (:class:`Sequencer`, sans-IO): tasks between two ``sync`` tasks form one
    step and run in parallel; a step ends when every task in it is reported done (or a ``wait``
    elapses); a step that exceeds its timeout fails the behaviour.
@@ -16,7 +19,8 @@ and a sequence of parameterised meta-tasks.  The coordinator
 Meta-tasks (``kind``): ``vehicle`` (drive a connector to a unit-vector target in its node's H or N
 frame, optional heading — Sec. V-A controller), ``hinge`` (turn the strut about the hinge line
 ``axis`` through its node until its vehicle is at ``target``, both unit vectors in the node's H or
-N frame, or by ``angle_deg`` open-loop; optional ``rate_deg_s``: align the vehicle's x axis
+N frame, or by ``angle_deg`` open-loop; optional ``rate_deg_s``, and ``tip_max_deg``: fail the
+step when the vehicle's node tilts more than that; align the vehicle's x axis
 normal to the hinge, then constant Eq. 26 wheel speeds — :mod:`freesn_agent.control.hinge`; for
 a triangle turning about an edge, Fig. 18, or a node rolling under a strut, Fig. 17), ``magnet``
 (magnet height, m), ``drive`` (raw wheel speeds for a duration), ``wait`` (seconds), ``sync``
@@ -42,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import networkx as nx
+import numpy as np
 from networkx.algorithms import isomorphism
 
 from freesn_agent.errors import ConfigError
@@ -62,6 +67,7 @@ __all__ = [
     "load_library",
     "match",
     "mismatch",
+    "toward",
 ]
 
 TASK_KINDS = ("vehicle", "hinge", "magnet", "drive", "wait", "sync", "connect", "disconnect")
@@ -75,6 +81,7 @@ _TASK_KEYS: dict[str, set[str]] = {
         "angle_deg",
         "axis",
         "rate_deg_s",
+        "tip_max_deg",
         "frame",
         "timeout_s",
     },
@@ -117,6 +124,9 @@ class Behaviour:
     struts: tuple[StrutSpec, ...]
     tasks: tuple[Task, ...]
     step_timeout_s: float = 120.0
+    #: nodes that lead when the behaviour travels, listed right to left seen from behind (file
+    #: key ``behaviour.front``; empty: the behaviour names no front, :func:`toward` keeps order)
+    front: tuple[str, ...] = ()
 
     def graph(self) -> nx.MultiGraph:
         """Undirected multigraph of the configuration; free ends become ``("free", strut)``."""
@@ -207,6 +217,9 @@ def _parse_task(v: Checker, i: int, raw: Any, struts: set[str], nodes: tuple[str
         if "rate_deg_s" in raw:
             rate = v.number(raw["rate_deg_s"], f"{where}.rate_deg_s", 0.0, 60.0, open_lo=True)
             params["rate"] = math.radians(rate)
+        if "tip_max_deg" in raw:  # fail when the vehicle's node tilts more (hinge.HingeGang)
+            tip = v.number(raw["tip_max_deg"], f"{where}.tip_max_deg", 0.0, 90.0, open_lo=True)
+            params["tip_max"] = math.radians(tip)
     elif kind == "magnet":
         v.table(raw, where, required={"height_m"})
         params["height_m"] = v.number(raw["height_m"], f"{where}.height_m", -0.015, 0.010)
@@ -218,11 +231,23 @@ def _parse_task(v: Checker, i: int, raw: Any, struts: set[str], nodes: tuple[str
     return Task(i, kind, strut=strut, side=side, params=params)
 
 
+def _front(v: Checker, raw: Any, nodes: tuple[str, ...]) -> tuple[str, ...]:
+    if not isinstance(raw, list):
+        raise v.err("behaviour.front", "must be a list of node names")
+    out = tuple(v.string(n, f"behaviour.front[{i}]") for i, n in enumerate(raw))
+    for i, n in enumerate(out):
+        if n not in nodes:
+            raise v.err(f"behaviour.front[{i}]", f"{n!r} is not a node of the configuration")
+    if len(set(out)) != len(out):
+        raise v.err("behaviour.front", "has duplicates")
+    return out
+
+
 def parse_behaviour(data: MappingT[str, Any], source: str = "behaviour") -> Behaviour:
     """Check a parsed behaviour TOML document; :class:`ConfigError` names the bad key."""
     v = Checker(source)
     doc = v.table(dict(data), "", {"behaviour", "configuration", "task"}, {"behaviour"})
-    head = v.sub(doc, "behaviour", allowed={"name", "description", "step_timeout_s"},
+    head = v.sub(doc, "behaviour", allowed={"name", "description", "step_timeout_s", "front"},
                  required={"name"})  # fmt: skip
     name = v.string(head["name"], "behaviour.name")
     conf = v.table(doc.get("configuration"), "configuration", {"nodes", "struts"},
@@ -257,6 +282,7 @@ def parse_behaviour(data: MappingT[str, Any], source: str = "behaviour") -> Beha
         nodes=nodes,
         struts=tuple(struts),
         tasks=tasks,
+        front=_front(v, head.get("front", []), nodes),
         step_timeout_s=v.number(
             head.get("step_timeout_s", 120.0),
             "behaviour.step_timeout_s",
@@ -380,6 +406,43 @@ def mismatch(behaviour: Behaviour, groups: Iterable[nx.MultiDiGraph]) -> str:
         return f"needs {_shape(bg, False)}; the topology has no strut"
     same = any(_shape(g, False) == _shape(bg, False) for g in gs)
     return f"needs {_shape(bg, same)}; has " + " / ".join(_shape(g, same) for g in gs)
+
+
+def toward(
+    behaviour: Behaviour,
+    mappings: Iterable[Mapping],
+    positions: MappingT[int, Any],
+    travel: Any,
+    up: Any = (0.0, 0.0, 1.0),
+) -> list[Mapping]:
+    """``mappings`` best first for travelling along ``travel`` (3,) (W, any length): the one
+    whose :attr:`Behaviour.front` nodes lead — their mean ahead of the mean of all the
+    behaviour's nodes along ``travel`` projected normal to ``up`` — and, among those leading
+    equally (leads rounded to the mm: mirror images, a front listed right to left), whose first
+    front node lies furthest to the right (``travel × up``) of its last.  ``positions``: node
+    id -> (3,) m, in one frame with ``up`` vertical (W, or a fused estimate's root frame H_r,
+    Sec. IV-C), ``travel`` in the same frame.  Without a front, or without a position for
+    every node, the order is kept (node order, :func:`match`)."""
+    maps = list(mappings)
+    u = np.asarray(up, dtype=np.float64)
+    u = u / np.linalg.norm(u)
+    d = np.asarray(travel, dtype=np.float64)
+    d = d - (d @ u) * u  # the travel over the ground
+    if not behaviour.front or not np.linalg.norm(d) > 0.0:
+        return maps
+    d = d / np.linalg.norm(d)
+    right = np.cross(d, u)
+
+    def score(m: Mapping) -> tuple[float, float]:
+        p = {n: np.asarray(positions[m.nodes[n]], dtype=np.float64) for n in behaviour.nodes}
+        lead = float((np.mean([p[n] for n in behaviour.front], axis=0)
+                      - np.mean(list(p.values()), axis=0)) @ d)  # fmt: skip
+        side = float((p[behaviour.front[0]] - p[behaviour.front[-1]]) @ right)
+        return round(lead, 3), side  # mm steps: equal leads fall to the handedness
+
+    if any(m.nodes[n] not in positions for m in maps for n in behaviour.nodes):
+        return maps
+    return sorted(maps, key=score, reverse=True)  # stable: ties keep node order
 
 
 def candidates(

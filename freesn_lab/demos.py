@@ -36,7 +36,7 @@ from numpy.typing import NDArray
 
 from freesn_agent import quat
 from freesn_agent.control.arc import ArcController, ArcGains
-from freesn_agent.control.hinge import HingeGains, HingeGang, HingeTurn
+from freesn_agent.control.hinge import HingeGains, HingeGang, HingePhase, HingeTurn
 from freesn_agent.frames import tangent_basis
 from freesn_agent.ids import Side
 from freesn_coordinator.library import Behaviour, Mapping, Task, load_behaviour, match
@@ -78,7 +78,8 @@ DEMOS: dict[str, Demo] = {
         scenario="fig18",
         behaviour="fig18-rolling.toml",
         nodes={"a": 1, "b": 2, "c": 3, "d": 4},
-        attach_to=("d", "a", "b", "c"),
+        # each roll's apex strut captures the risen rear node (freesn_lab/rolling.py)
+        attach_to=("a", "b", "c", "a"),
     ),
     "fig17": Demo(
         scenario="fig17",
@@ -450,13 +451,15 @@ def _hinges(world: Any, running: list[_Running], gang: list[HingeGang]) -> None:
                 angle=p.get("angle"),
                 other_attached=other,
                 gains=HingeGains(rate=p.get("rate", HingeGains.rate)),
+                tip_max=p.get("tip_max"),
             )
             turns.append(r.hinge)
         bodies = [world.connection(r.strut_id, r.side.other) for r in runs]
         gang.append(HingeGang(turns, bodies))
     g = gang[0]
     now = world.time
-    for k, b in g.poll(now, list(qs)):
+    nodes = [world.q_w_n(world.connection(r.strut_id, r.side)) for r in runs]
+    for k, b in g.poll(now, list(qs), nodes):
         runs[k].bursts[b.side] = (b.left, b.right, now + b.duration)
     for r in runs:
         for side, (wl, wr, until) in list(r.bursts.items()):
@@ -465,7 +468,7 @@ def _hinges(world: Any, running: list[_Running], gang: list[HingeGang]) -> None:
                 del r.bursts[side]
             if world.connection(r.strut_id, side) is not None:
                 world.set_wheel_speeds(r.strut_id, side, wl, wr)
-    if g.done and not any(r.bursts for r in runs):
+    if g.phase is HingePhase.FAILED or (g.done and not any(r.bursts for r in runs)):
         for r in runs:
             r.done = True
         if g.failure:

@@ -13,10 +13,16 @@ can be replaced when the figure's geometry is known):
   ``s5 b→d``, ``s6 c→d``); strut ``s2`` on ``b``, free, 12° above the line ``b–c`` (its end
   41 mm off ``c``); strut ``s4`` on ``a``, free, raised 30° from the vertical towards the edge
   ``b–c``;
-  strut ``s7`` upright on ``d``;
+  strut ``s7``, the mast, on ``d``, 25° from upright forward (+x): a strut standing exactly
+  upright has its spin about its own axis unobservable (gravity and its array direction both lie
+  along it), so with raw accelerometers (the paper's Eq. 12 correction) its estimate started
+  146° off in spin and its first lean ran away; tilted, gravity fixes the spin at rest;
 * **connection 1** (d): the two free ends lift their magnets (10 mm), ``s2`` swings down to
   point at ``c`` and lowers them (the attraction pulls it on);
-* **stand up** (e)–(f): the mast ``s7`` leans forward over ``d`` and the triangle ``a b c`` turns
+* **stand up** (e)–(f): the mast ``s7`` leans forward over ``d``, the free ``s4`` leans towards
+  the edge ``b–c`` only as far as keeps it 65° from the legs ``s1``, ``s3`` on ``a`` (the node's
+  localizer separates arrays ≥ 55° apart, Sec. III-B: lying horizontal, 30° from both, it let
+  the legs' heading estimates drift and the stand-up overshoot), and the triangle ``a b c`` turns
   about the edge ``b–c`` (hinge turns of ``s1`` on ``b`` and ``s3`` on ``c``) until ``a`` stands
   over ``b c d`` — the tetrahedron's three legs ``s1 s3 s4`` meet at ``a``;
 * **connection 2** (g): the free ``s4`` points at ``d`` and captures it;
@@ -42,7 +48,7 @@ from numpy.typing import NDArray
 
 from freesn_agent.spec import SPEC
 
-from .rolling import EDGE, SYNC, _change, _hinge_angle, _unit
+from .rolling import EDGE, MIN_SEPARATION_DEG, SYNC, _change, _hinge_angle, _unit
 
 F64 = NDArray[np.float64]
 
@@ -68,6 +74,7 @@ STRUTS: dict[str, tuple[int, str, str | None]] = {
 }
 LIFTED = 0.010  # m, magnet height of a free end on its way to a node (above the 5 mm capture)
 S2_TILT_DEG = 12.0  # s2 starts this far above the line b–c (its free end 41 mm off c)
+MAST_TILT_DEG = 25.0  # s7 starts this far from upright, towards +x (its spin observable)
 
 
 def _side_on(strut: str, node: str) -> str:
@@ -103,6 +110,21 @@ def _hinge(strut: str, node: str, axis: F64, target: F64 | None = None,
     return out + 'frame = "H"\n'
 
 
+def lowest_clear(
+    toward: F64, up: F64, others: list[F64], min_deg: float = MIN_SEPARATION_DEG
+) -> F64:
+    """``(3,)`` unit: the direction of the plane spanned by unit ``toward`` and ``up`` (normal
+    to each other) that rises least above ``toward`` while keeping ``min_deg`` from every unit
+    vector of ``others`` (searched in 0.05° steps of elevation up to ``up``)."""
+    c = math.cos(math.radians(min_deg))
+    o = np.array(others)
+    for e in np.radians(np.arange(0.0, 90.0001, 0.05)):
+        v = math.cos(e) * toward + math.sin(e) * up
+        if float((o @ v).max()) <= c:
+            return _unit(v)
+    raise ValueError(f"no direction between {toward} and {up} {min_deg} deg clear of {others}")
+
+
 def _magnet(strut: str, side: str, h: float) -> str:
     return f'[[task]]\nkind = "magnet"\nstrut = "{strut}"\nside = "{side}"\nheight_m = {h}\n'
 
@@ -120,7 +142,7 @@ def scenario_toml() -> str:
         "node 4 (d) beyond its edge 2-3, all resting on the table; struts 1 (1->2), 3 (3->1),",
         "5 (2->4), 6 (3->4) lie flat; strut 2 on node 2 is free, 12 deg above the line 2-3 (its",
         "end 41 mm off node 3); strut 4 on node 1 is free, 30 deg from upright towards the edge",
-        "2-3; strut 7 stands on node 4.  The behaviour",
+        "2-3; strut 7 stands on node 4, 25 deg from upright towards +x.  The behaviour",
         "`fig17-reconfigure` connects strut 2 to node 3, stands node 1 up over 2-3-4, connects",
         'strut 4 to node 4, lets strut 7 go and drives the vehicle 0.3 m along +x."""',
         "",
@@ -133,7 +155,8 @@ def scenario_toml() -> str:
     out.append("")
     up12 = np.array([0.0, math.cos(math.radians(S2_TILT_DEG)), math.sin(math.radians(S2_TILT_DEG))])
     free_dir = {"s2": up12, "s4": np.array([0.5, 0.0, 0.866]),
-                "s7": np.array([0.0, 0.0, 1.0])}  # fmt: skip
+                "s7": np.array([math.sin(math.radians(MAST_TILT_DEG)), 0.0,
+                                math.cos(math.radians(MAST_TILT_DEG))])}  # fmt: skip
     for name, (sid, lo, up) in STRUTS.items():
         out += ["[[connections]]", f"strut = {sid}", 'side = "lower"', f"node = {NODE_IDS[lo]}"]
         if up is None:
@@ -157,6 +180,7 @@ def behaviour_toml(drive_m: float = DRIVE_M) -> str:
         'description = "Fig. 17: two connections and one disconnection into the three-legged '
         'vehicle, which stands up and drives forward"',
         "step_timeout_s = 120.0",
+        'front = ["d"]  # leads when it drives (+x): picks the mapping (library.toward)',
         "",
         "[configuration]",
         'nodes = ["a", "b", "c", "d"]',
@@ -172,10 +196,16 @@ def behaviour_toml(drive_m: float = DRIVE_M) -> str:
     out += _magnet("s2", "upper", LIFTED) + _magnet("s4", "upper", LIFTED) + SYNC
     out += _vehicle("s2", "b", pos["c"] - pos["b"]) + SYNC
     out += _magnet("s2", "upper", 0.0) + _change("connect", "s2", "upper", "c") + SYNC
-    # stand up: the mast leans forward, the arm lies towards the hinge, a turns over b-c
+    # stand up: the mast leans forward, the arm leans towards the hinge, a turns over b-c
     out += "# ---- stand up: a turns about b-c over b c d\n"
     out += _vehicle("s7", "d", up + 0.3 * nf)
-    out += _vehicle("s4", "a", nf) + SYNC  # horizontal: least moment about the hinge
+    # the arm leans towards the hinge (less moment about it) only as far as node a's localizer
+    # still tells it from the legs s1, s3 (Sec. III-B: arrays >= 55 deg apart; MIN_SEPARATION_DEG
+    # leaves room for control error).  Horizontal (nf) it sat 30 deg from both: s1's estimate
+    # (from a's localizer) drifted 0.9 -> 4.3 deg while s1 lay still, the hinge turn overshot
+    # on it (a 6 mm past the apex) and s4's end came to 7.8 mm of d, at the 8 mm capture limit.
+    legs = [_unit(pos["b"] - pos["a"]), _unit(pos["c"] - pos["a"])]
+    out += _vehicle("s4", "a", lowest_clear(nf, up, legs)) + SYNC
     out += _vehicle("s7", "d", nf + 0.2 * up) + SYNC
     u = _unit(pos["c"] - pos["b"])
     tri = (pos["b"] + pos["c"] + pos["d"]) / 3

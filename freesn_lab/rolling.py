@@ -2,19 +2,36 @@
 library meta-tasks (Sec. V-B), written out as ``freesn_coordinator/behaviours/fig18-rolling.toml``.
 
 One roll over the hinge edge ``(h1, h2)`` with rear base node ``r`` and apex ``p`` (Sec. VII-B,
-Fig. 18 (b)-(d), as read here):
+Fig. 18 (b)-(d), as read here); the *apex strut* stands on ``p`` with one side free:
 
 1. **open**: the strut ``r–p`` lets go of ``p`` (its magnet raised to 10 mm; the "double-arm
-   configuration": it and the apex strut are the two free arms); the top struts shift back;
+   configuration": it and the apex strut are the two free arms); the freed arm leans back;
 2. **lower the front arm**: the triangle ``h1 h2 p`` turns about the hinge line until ``p`` lies on
    the table at ``p'``, the mirror image of ``r`` across the hinge (struts ``h1–p`` and ``h2–p``
    driven from ``h1`` and ``h2`` through waypoints on the circle about the hinge — a great-circle
-   arc from each end would not keep the triangle's shape);
-3. **raise the rear arm**: the triangle ``h1 h2 r`` turns about the hinge up to the new apex
-   ``r'`` over ``h1 h2 p'`` (the top struts shifted forward first, so that the centre of mass stays
-   over the new base when ``r`` leaves the table);
-4. **close**: the free strut on ``r`` points at ``p'`` and lowers its magnet: the tetrahedron is
-   closed one face further on.
+   arc from each end would not keep the triangle's shape); the apex strut leans back with it;
+3. **raise the rear arm**: the apex strut shifts forward over ``p'`` and the free arm on ``r``
+   towards the hinge, so that the centre of mass is over the new base when ``r`` leaves the
+   table; the triangle ``h1 h2 r`` turns about the hinge up to the new apex ``r'``;
+4. **close**: the free arm stands up on ``r'`` — the next roll's apex strut — and the apex strut
+   points from ``p'`` at ``r'`` and lowers its magnet: the tetrahedron is closed one face further
+   on, the edge ``r'–p'`` now made by the old apex strut.
+
+**Stability margin** (:func:`balances`, :class:`Balance`).  With the tetrahedron's nodes and
+struts fixed by the geometry, the only masses a roll can move are its two free struts (0.43 kg
+each of 4.25 kg).  Landed (``p'`` down, ``r`` still down) the structure is symmetric about the
+hinge, so the side the centre of mass falls on is decided by those two alone.  Lowering needs it
+behind the hinge, the rear's lift-off in front of it.  The apex strut rides on the front node, so
+it lies behind while the front comes down (leaning back) and well in front when the rear lifts
+(leaning forward): margins of 10.3–10.6 mm (lowering) and 14.3–14.5 mm (lift-off) in every
+roll, ratios of the gravity moments 1.24 and 1.34 (19.7 mm and 1.53 with the free arm
+horizontal).  The earlier plan kept one strut as *the* apex strut: from roll 2 on it sat on a
+hinge node (lever ≤ l_S), with the other free arm on the rear node (lever ≥ 0.072 m behind),
+and no direction of the two gives more than +2.7 mm at lift-off (0.2–0.5 mm as shipped, ratio
+1.01): the front turned back about the hinge instead of the rear rising, the swarm's roll-2
+failure.  Closing with the apex strut keeps a strut on the apex at every roll.  Every hinge
+task carries ``tip_max_deg`` (:data:`TIP_MAX_DEG`): its node should not move, so a node that
+tilts more fails the step instead of flipping the structure.
 
 The rear arm and the front arm turn with ``hinge`` tasks (:mod:`freesn_agent.control.hinge`:
 each hinge strut's vehicle x axis set normal to its face, then constant Eq. 26 wheel speeds — the
@@ -34,10 +51,11 @@ apart on the sphere (Sec. III-B), so every vehicle target of a free arm (the ope
 apex strut) should stay at least ``MIN_SEPARATION_DEG`` from the other connectors of its node
 at that moment of the plan (:func:`clear_target`: the nearest direction that is, when the wanted
 one is not).  The apex strut's targets are cleared: leaning back once the apex has landed it lay
-32° from the two front struts, and the node's localizer merged them (what stopped the roll in
-the swarm).  The free arm's shift "horizontal towards the hinge" is *not* cleared: it lies 30°
-from both base struts of its node, but raised out of their way (63°) it changed the rear
-raise's dynamics and the truth-driven run failed in roll 2 — open.
+32° from the two front struts, and the node's localizer merged them.  So is the free arm's shift
+towards the hinge (:data:`ARM_CLEAR_DEG`): horizontal it lay 30° from both base struts of its
+node; cleared it rises ≈ 61° and the truth-driven run keeps every pair of connectors on a node
+≥ 57° apart.  The apex strut's closing direction is the tetrahedron's own edge, 60° from the
+others, and is not cleared.
 
 Run ``python -m freesn_lab.rolling`` to print the behaviour file.  Targets are unit vectors in the
 H frame of the node a vehicle sits on, taken as aligned with W (a node's H frame follows its yaw
@@ -51,6 +69,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from freesn_agent.spec import SPEC, ModuleSpec
 
 F64 = NDArray[np.float64]
 
@@ -92,11 +112,6 @@ def _sphere(n: int = 6000) -> F64:
 
 
 _CANDIDATES = _sphere()
-#: separation (deg) the free arm's shift towards the hinge keeps from its node's base struts
-#: (None: the shift is not cleared; see the module docstring)
-ARM_CLEAR_DEG: float | None = None
-
-
 #: least elevation (rad) of a moved target: a free arm never points into the table (the world
 #: has no strut–table contact to stop it)
 MIN_ELEVATION = math.radians(5.0)
@@ -140,35 +155,64 @@ def _rotate(v: F64, axis: F64, angle: float) -> F64:
     return out
 
 
+#: connectivity as the rolls change it: strut -> [lower node, upper node] (None: free)
+Conn = dict[str, list[str | None]]
+
+
+def initial_conn() -> Conn:
+    """The fig18 scenario's connectivity (:data:`STRUTS`) as a mutable :data:`Conn`."""
+    return {name: [lo, up] for name, (lo, up) in STRUTS.items()}
+
+
 @dataclass
 class Roll:
-    """One roll: hinge nodes, rear node, apex, the strut opened and where everything goes."""
+    """One roll: hinge nodes, rear node, apex, the strut opened (rear–apex), the apex strut
+    (standing on the apex; it closes the tetrahedron onto the risen rear node) and where
+    everything goes."""
 
     h1: str
     h2: str
     rear: str
     apex: str
-    opened: str  # the strut rear–apex
+    opened: str  # the strut rear–apex: lets go of the apex, becomes the next apex strut
+    top: str  # the apex strut: on the apex, captures the rear node at r'
     p_new: F64  # apex's landing place p'
     r_new: F64  # rear node's new apex place r'
     normal: F64  # hinge's outward horizontal normal (forward of this roll)
 
 
-def _strut_between(x: str, y: str) -> str:
-    for name, (lo, up) in STRUTS.items():
-        if {lo, up} == {x, y}:
+def _strut_between(conn: Conn, x: str, y: str) -> str:
+    for name, ends in conn.items():
+        if set(ends) == {x, y}:
             return name
     raise KeyError((x, y))
 
 
-def _side_on(strut: str, node: str) -> str:
-    return "lower" if STRUTS[strut][0] == node else "upper"
+def _side_on(conn: Conn, strut: str, node: str) -> str:
+    return "lower" if conn[strut][0] == node else "upper"
+
+
+def _free_side(conn: Conn, strut: str) -> str:
+    return "lower" if conn[strut][0] is None else "upper"
+
+
+def _apex_strut(conn: Conn, node: str) -> str:
+    """The strut held on ``node`` alone (the apex strut)."""
+    return next(s for s, ends in conn.items() if node in ends and None in ends)
+
+
+def _roll_conn(conn: Conn, roll: Roll) -> None:
+    """The connectivity after ``roll``: the opened strut off the apex, the apex strut on the
+    rear node."""
+    conn[roll.opened][0 if _side_on(conn, roll.opened, roll.apex) == "lower" else 1] = None
+    conn[roll.top][0 if _free_side(conn, roll.top) == "lower" else 1] = roll.rear
 
 
 def plan(pos: dict[str, F64], rolls: int = 4) -> list[Roll]:
     """The rolls from positions ``pos`` (m): each over the base edge whose outward normal points
     most along +x (the one just crossed excluded), the ±60° edges taken alternately."""
     pos = {k: v.copy() for k, v in pos.items()}
+    conn = initial_conn()
     out = []
     side = 1.0
     for _ in range(rolls):
@@ -192,9 +236,86 @@ def plan(pos: dict[str, F64], rolls: int = 4) -> list[Roll]:
         p_new = 2 * foot - pos[r]
         tri = (pos[h1] + pos[h2] + p_new) / 3
         r_new = tri + np.array([0.0, 0.0, EDGE * math.sqrt(2.0 / 3.0)])
-        out.append(Roll(h1, h2, r, apex, _strut_between(r, apex), p_new, r_new, nrm))
+        roll = Roll(
+            h1, h2, r, apex, _strut_between(conn, r, apex), _apex_strut(conn, apex),
+            p_new, r_new, nrm,
+        )  # fmt: skip
+        out.append(roll)
+        _roll_conn(conn, roll)
         pos[apex], pos[r] = p_new, r_new
     return out
+
+
+#: clearance (deg) of the free arm's shift towards the hinge from its node's base struts
+#: (None: not cleared — horizontal towards the hinge, 30° from them, where the node's localizer
+#: merges their arrays; cleared it rises ≈ 61°, which costs 5 mm of the lift-off margin)
+ARM_CLEAR_DEG: float | None = MIN_SEPARATION_DEG
+
+#: the most a hinge node may tilt during a hinge turn (deg): it should not move at all (the
+#: side it holds stays on the table), so more means that side is turning instead of the far
+#: one — the step fails rather than flipping the structure
+TIP_MAX_DEG = 10.0
+
+#: the stated least stability margin (m) of every roll's two phases in the shipped plan: the
+#: centre of mass at least this far on the safe side of the hinge line (:func:`balances`)
+MIN_MARGIN = 0.008
+
+
+@dataclass(frozen=True)
+class Balance:
+    """Static balance of one phase of a roll about its hinge line (the gravity moments of the
+    whole structure, Table I masses; strut centres ``l_S`` from their nodes).
+
+    ``phase``: ``"lower"`` — the front triangle at its lowest waypoint, on the table: the centre
+    of mass must stay *behind* the hinge, else the whole structure tips forward over it;
+    ``"raise"`` — the rear node at lift-off: the centre of mass must be *in front of* the hinge
+    (over the new base), else the front triangle turns back about the hinge instead of the rear
+    rising.  ``com_offset`` (m): the centre of mass's horizontal distance from the hinge line
+    along the roll's forward normal; ``margin`` (m): that distance on the safe side (> 0 safe);
+    ``ratio``: the safe side's gravity moment over the other side's."""
+
+    roll: int
+    phase: str
+    com_offset: float
+    margin: float
+    ratio: float
+
+
+def balance(
+    pos: dict[str, F64],
+    free: dict[str, tuple[str, F64]],
+    hinge: F64,
+    normal: F64,
+    conn: Conn,
+    spec: ModuleSpec = SPEC,
+) -> tuple[float, float, float]:
+    """``(com_offset, forward, back)``: the centre of mass's signed horizontal distance (m) from
+    the hinge line through ``hinge`` along the unit horizontal ``normal``, and the structure's
+    gravity moments (kg·m) in front of and behind that line.  Nodes at ``pos``; a strut held at
+    both ends (``conn``) at the midpoint of its nodes; a free arm (``free``: strut -> (its node,
+    its direction)) ``l_S`` along its direction."""
+    reach = EDGE / 2.0
+    items = [(spec.node_mass, pos[n]) for n in pos]
+    for name, (lo, up) in conn.items():
+        if name in free:
+            on, d = free[name]
+            items.append((spec.strut_mass, pos[on] + reach * _unit(d)))
+        elif lo is not None and up is not None:
+            items.append((spec.strut_mass, (pos[lo] + pos[up]) / 2.0))
+    fwd = back = mass = 0.0
+    for m, x in items:
+        lever = float((x - hinge) @ normal)
+        mass += m
+        fwd += m * max(lever, 0.0)
+        back += m * max(-lever, 0.0)
+    return (fwd - back) / mass, fwd, back
+
+
+def _check(roll: int, phase: str, moments: tuple[float, float, float]) -> Balance:
+    off, fwd, back = moments
+    if phase == "lower":
+        return Balance(roll, phase, off, -off, back / fwd if fwd > 0 else math.inf)
+    return Balance(roll, phase, off, off, fwd / back if back > 0 else math.inf)
 
 
 def _hinge_angle(h: F64, u: F64, x: F64, y: F64) -> float:
@@ -204,25 +325,24 @@ def _hinge_angle(h: F64, u: F64, x: F64, y: F64) -> float:
     return math.atan2(float(u @ np.cross(a, b)), float(a @ b))
 
 
-def _vehicle(strut: str, node: str, target: F64, timeout: float | None = None) -> str:
+def _vehicle(strut: str, side: str, target: F64) -> str:
     t = ", ".join(f"{c:.6f}" for c in _unit(target))
-    extra = f", timeout_s = {timeout:g}" if timeout else ""
     return (
-        f'[[task]]\nkind = "vehicle"\nstrut = "{strut}"\nside = "{_side_on(strut, node)}"\n'
-        f'target = [{t}]\nframe = "H"{extra}\n'
+        f'[[task]]\nkind = "vehicle"\nstrut = "{strut}"\nside = "{side}"\n'
+        f'target = [{t}]\nframe = "H"\n'
     )
 
 
-def _hinge(strut: str, node: str, target: F64, axis: F64) -> str:
+def _hinge(strut: str, side: str, target: F64, axis: F64) -> str:
     t = ", ".join(f"{c:.6f}" for c in _unit(target))
     a = ", ".join(f"{c:.6f}" for c in _unit(axis))
     return (
-        f'[[task]]\nkind = "hinge"\nstrut = "{strut}"\nside = "{_side_on(strut, node)}"\n'
-        f'target = [{t}]\naxis = [{a}]\nframe = "H"\n'
+        f'[[task]]\nkind = "hinge"\nstrut = "{strut}"\nside = "{side}"\n'
+        f'target = [{t}]\naxis = [{a}]\nframe = "H"\ntip_max_deg = {TIP_MAX_DEG:g}\n'
     )
 
 
-def _magnet(strut: str, node: str, side: str, h: float) -> str:
+def _magnet(strut: str, side: str, h: float) -> str:
     return f'[[task]]\nkind = "magnet"\nstrut = "{strut}"\nside = "{side}"\nheight_m = {h}\n'
 
 
@@ -235,18 +355,14 @@ def _change(kind: str, strut: str, side: str, node: str | None = None) -> str:
     return f'[[task]]\nkind = "{kind}"\nstrut = "{strut}"\nside = "{side}"\n{extra}'
 
 
-def _top_node() -> str:
-    return STRUTS[TOP][0]
-
-
 def _others_on(
-    node: str, moving: str, pos: dict[str, F64], free: dict[str, tuple[str, F64]], opened: str
+    node: str, moving: str, pos: dict[str, F64], free: dict[str, tuple[str, F64]], conn: Conn
 ) -> list[F64]:
     """Directions (unit, W ≈ H) of the connectors on ``node`` other than ``moving``'s: a strut
     held at both ends points at its other node, a free arm (``free``: strut -> (its node, its
-    last target)) along its target; ``opened`` is held only on its node in ``free``."""
+    last target)) along its target."""
     out = []
-    for name, (lo, up) in STRUTS.items():
+    for name, (lo, up) in conn.items():
         if name == moving or node not in (lo, up):
             continue
         if name in free:
@@ -255,14 +371,29 @@ def _others_on(
                 out.append(d)
             continue
         other = up if lo == node else lo
-        if other is not None and name != opened:
+        if other is not None:
             out.append(_unit(pos[other] - pos[node]))
     return out
 
 
 def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
     """The behaviour file's text: configuration plus ``rolls`` rolls of meta-tasks."""
+    return _generate(rolls, waypoints)[0]
+
+
+def balances(rolls: int = 4, waypoints: int = WAYPOINTS) -> list[Balance]:
+    """The plan's :class:`Balance` checks, two per roll (``"lower"``, then ``"raise"``)."""
+    return _generate(rolls, waypoints)[1]
+
+
+def _generate(
+    rolls: int, waypoints: int, arm_clear_deg: float | None = ARM_CLEAR_DEG
+) -> tuple[str, list[Balance]]:
+    """The behaviour file's text and the balance of every roll's two phases; ``arm_clear_deg``:
+    the clearance of the free arm's shift towards the hinge (None: not cleared)."""
     pos = {k: v.copy() for k, v in NODES.items()}
+    conn = initial_conn()
+    checks: list[Balance] = []
     lines = [
         "# Generated by `python -m freesn_lab.rolling` (the geometry and the reading of Fig. 18",
         "# are in freesn_lab/rolling.py).  Fig. 18 rolling, four times, on the fig18 scenario.",
@@ -281,85 +412,87 @@ def behaviour_toml(rolls: int = 4, waypoints: int = WAYPOINTS) -> str:
         lines.append(f'  {{ name = "{name}", lower = "{lo}"{upper} }},')
     lines += ["]", ""]
     out = "\n".join(lines) + "\n"
-    top = _top_node()
     up = np.array([0.0, 0.0, 1.0])
-    free: dict[str, tuple[str, F64]] = {TOP: (top, up)}  # free arms: strut -> (node, target)
+    # free arms: strut -> (its node, its target)
+    free: dict[str, tuple[str, F64]] = {TOP: (STRUTS[TOP][0], up)}
 
     def vehicle(
-        strut: str,
-        node: str,
-        target: F64,
-        at: dict[str, F64],
-        opened: str,
-        min_deg: float = MIN_SEPARATION_DEG,
+        strut: str, node: str, target: F64, at: dict[str, F64], min_deg: float = MIN_SEPARATION_DEG
     ) -> str:
         """A vehicle task whose target keeps ``min_deg`` clear of the node's other connectors
         (at the plan positions ``at``)."""
-        others = _others_on(node, strut, at, free, opened)
-        t = clear_target(target, others, min_deg=min_deg)
+        t = clear_target(target, _others_on(node, strut, at, free, conn), min_deg)
         free[strut] = (node, t)
-        return _vehicle(strut, node, t)
+        return _vehicle(strut, _side_on(conn, strut, node), t)
 
     for k, roll in enumerate(plan(pos, rolls)):
         h1, h2, r, p = roll.h1, roll.h2, roll.rear, roll.apex
-        nf = roll.normal
-        op = roll.opened
+        nf, op, top = roll.normal, roll.opened, roll.top
+        assert free[top][0] == p
         out += f"# ---- roll {k + 1}: over the edge {h1}-{h2}, {r} rises, {p} comes down\n"
-        # 1. open: the rear–apex strut lets go of the apex; the top strut shifts back
-        free_side = _side_on(op, p)
-        out += _magnet(op, p, free_side, 0.010) + _change("disconnect", op, free_side)
-        out += SYNC
+        # 1. open: the rear–apex strut lets go of the apex (the apex strut's free magnet, which
+        #    closes the roll, is raised too)
+        free_side = _side_on(conn, op, p)
+        out += _magnet(op, free_side, 0.010)
+        if k == 0:
+            out += _magnet(top, _free_side(conn, top), 0.010)
+        out += _change("disconnect", op, free_side) + SYNC
+        conn[op][0 if free_side == "lower" else 1] = None
         free[op] = (r, _unit(pos[p] - pos[r]))
         # the freed arm leans back (centre of mass behind the hinge while the front comes down)
         arm_dir = _unit(pos[p] - pos[r])
         back = _unit(-abs(arm_dir @ nf) * nf + (arm_dir @ up) * up)
-        out += vehicle(op, r, back, pos, op) + SYNC  # (≥ 59° clear as it is)
+        out += vehicle(op, r, back, pos) + SYNC
         # 2. lower the front arm: p about the hinge through waypoints
         u = _unit(pos[h2] - pos[h1])
         ang = _hinge_angle(pos[h1], u, pos[p], roll.p_new)
+        lows: list[tuple[float, float, float]] = []
         for i in range(1, waypoints + 1):
             x = pos[h1] + _rotate(pos[p] - pos[h1], u, ang * i / waypoints)
             for h in (h1, h2):
-                out += _hinge(_strut_between(h, p), h, x - pos[h], u)
+                s = _strut_between(conn, h, p)
+                out += _hinge(s, _side_on(conn, s, h), x - pos[h], u)
             # the apex strut stays upright while p is behind the hinge, then leans back
             behind = (x - pos[h1]) @ nf < 0.0
             at = {**pos, p: x}
-            out += vehicle(TOP, top, up if behind else -nf + 0.2 * up, at, op)
-            out += SYNC
+            out += vehicle(top, p, up if behind else -nf + 0.2 * up, at) + SYNC
+            lows.append(balance(at, free, pos[h1], nf, conn))
+        checks.append(_check(k + 1, "lower", max(lows)))  # the CoM farthest forward
         pos[p] = roll.p_new
-        # 3. the top struts shift forward: the apex strut over the front, the free arm
-        #    towards the hinge (the least moment the rear must lift; raised clear of the base
-        #    struts on its node)
+        # 3. the apex strut shifts over the front, the free arm towards the hinge (horizontal is
+        #    the least moment the rear must lift, but 30° from the base struts on its node: it
+        #    is raised clear of them, ARM_CLEAR_DEG)
         ang_r = _hinge_angle(pos[h1], u, pos[r], roll.r_new)
-        out += vehicle(TOP, top, up + 0.3 * nf, pos, op)
-        # (kept low: raised out of the base struts' way the arm pulls its node over the top of
-        # the raise; so it turns aside, horizontal, nearly along the hinge)
-        if ARM_CLEAR_DEG is None:  # not cleared: see the module docstring
-            out += _vehicle(op, r, nf) + SYNC
+        out += vehicle(top, p, up + 0.3 * nf, pos)
+        if arm_clear_deg is None:
+            out += _vehicle(op, _side_on(conn, op, r), nf) + SYNC
+            free[op] = (r, nf)
         else:
-            out += vehicle(op, r, nf, pos, op, min_deg=ARM_CLEAR_DEG) + SYNC
-        out += vehicle(TOP, top, nf + 0.2 * up, pos, op) + SYNC
+            out += vehicle(op, r, nf, pos, arm_clear_deg) + SYNC
+        out += vehicle(top, p, nf + 0.2 * up, pos) + SYNC
+        checks.append(_check(k + 1, "raise", balance(pos, free, pos[h1], nf, conn)))
         # raise the rear arm: r about the hinge up to the new apex (hinge turns, constant
         # Eq. 26 wheel speeds with x_V normal to the rear face)
         for i in range(1, RAISE_STAGES + 1):
             x = pos[h1] + _rotate(pos[r] - pos[h1], u, ang_r * i / RAISE_STAGES)
             for h in (h1, h2):
-                out += _hinge(_strut_between(h, r), h, x - pos[h], u)
-            if top == r:
-                out += vehicle(TOP, top, nf + 0.2 * up, {**pos, r: x}, op)
+                s = _strut_between(conn, h, r)
+                out += _hinge(s, _side_on(conn, s, h), x - pos[h], u)
             out += SYNC
         # the rear node turned with its face: its free arm's direction turned with it
-        on, d = free[op]
-        free[op] = (on, _rotate(d, u, ang_r))
-        if top == r:
-            free[TOP] = (top, _rotate(free[TOP][1], u, ang_r))
+        free[op] = (r, _rotate(free[op][1], u, ang_r))
         pos[r] = roll.r_new
-        # 4. close: the arm points at p' and captures it; the apex strut stands up
-        out += _vehicle(op, r, roll.p_new - roll.r_new) + SYNC
-        del free[op]
-        out += _magnet(op, p, free_side, 0.0)
-        out += _change("connect", op, free_side, p) + SYNC
-    return out
+        # 4. close: the free arm stands up on r' (the next roll's apex strut); the apex strut
+        #    points from p' at r' (the tetrahedron's edge, 60° from p's others: not cleared)
+        #    and captures it — the tetrahedron one face further on
+        out += vehicle(op, r, up, pos) + SYNC
+        top_side = _free_side(conn, top)
+        out += _vehicle(top, _side_on(conn, top, p), pos[r] - pos[p]) + SYNC
+        del free[top]
+        out += _magnet(top, top_side, 0.0)
+        out += _change("connect", top, top_side, r) + SYNC
+        conn[top][0 if top_side == "lower" else 1] = r
+    return out, checks
 
 
 def expected_advance(rolls: int = 4) -> tuple[float, float]:

@@ -9,24 +9,29 @@ Eq. 12 correction) the apex strut's estimate stays far off and step 5 times out.
 
 What runs: the first five steps of roll 1 of the shipped file (open the rear strut from the
 apex, lean it back, lower the front arm in three ganged hinge steps until the apex lands), as a
-behaviour of its own.  The four rolls (≈ 480 s simulated) are too slow for the suite, and they
-do not complete yet: at step 6 the free arm turns "horizontal towards the hinge", 30° from both
-base struts on its node, and the node's localizer (which separates arrays ≥ 55° apart,
-Sec. III-B) loses its track (fig17's stand-up has the same arm move).
+behaviour of its own.  A whole roll is eleven steps, ≈ 175 s simulated, about 2.5× this run's
+wall time — over the suite's budget for one test — and the four rolls (≈ 640 s simulated) run
+from the command line (``freesn swarm --world physics --scenario fig18 --behaviour rolling
+--calibrate-imu --json``).  The hinge tasks carry ``tip_max_deg``: the nodes the hinge struts
+sit on must not tilt while the front comes down (checked here from the truth too).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import numpy as np
 import pytest
 
+from freesn_agent.control.hinge import node_up
 from freesn_coordinator.library import parse_behaviour
 from freesn_sim.swarm import Swarm, SwarmOptions, run_on_loop
 
 pytestmark = pytest.mark.slow
 
 NAME = "rolling-lower"
+HINGE_NODES = (2, 3)  # b and c: the hinge of roll 1
 STEPS = 5  # open, lean back, three hinge waypoints: the apex lands
 
 
@@ -39,6 +44,7 @@ class _LowerSwarm(Swarm):
         from freesn_lab import rolling
 
         await super().start_coordinator()
+        self.up0 = {n: node_up(self.world.q_w_n(n)) for n in HINGE_NODES}
         doc = tomllib.loads(rolling.behaviour_toml(rolls=1))
         doc["behaviour"]["name"] = NAME
         tasks, syncs = [], 0
@@ -54,16 +60,23 @@ class _LowerSwarm(Swarm):
         runner._matches = None  # the match cache is per topology version
 
 
-def _run(seed: int) -> dict[str, Any]:
+def _run(seed: int) -> tuple[dict[str, Any], dict[int, float]]:
+    """The run's JSON and the hinge nodes' tilt at the end against the start (deg, truth)."""
     pytest.importorskip("mujoco")
     opts = SwarmOptions(
         scenario="fig18", seed=seed, world="physics", behaviour=NAME, calibrate_imu=True
     )
-    return run_on_loop(_LowerSwarm(opts).run())
+    sw = _LowerSwarm(opts)
+    res = run_on_loop(sw.run())
+    tilt = {}
+    for n, up0 in sw.up0.items():
+        c = float(np.clip(np.dot(up0, node_up(sw.world.q_w_n(n))), -1.0, 1.0))
+        tilt[n] = math.degrees(math.acos(c))
+    return res, tilt
 
 
 def test_fig18_lowers_the_front_arm_through_the_swarm() -> None:
-    res = _run(0)
+    res, tilt = _run(0)
     b = res["behaviour"]
     assert b["phase"] == "DONE", b["detail"]
     assert len(b["steps"]) == STEPS
@@ -84,3 +97,5 @@ def test_fig18_lowers_the_front_arm_through_the_swarm() -> None:
     assert pd["position_median_mm"] < 3.0 * pd["start_position_rms_mm"] + 1.0, pd
     assert pd["position_max_mm"] < 20.0, pd
     assert res["world"]["max_violation_m"] < 0.5e-3
+    # the hinge nodes held still under the turning front (their tip limit is 10 deg)
+    assert all(t < 3.0 for t in tilt.values()), tilt

@@ -33,6 +33,40 @@ def test_rolling_geometry_advances_three_face_widths() -> None:
         assert r.p_new[2] == pytest.approx(0.06, abs=1e-12)
 
 
+def test_every_roll_keeps_its_centre_of_mass_on_the_safe_side_of_the_hinge() -> None:
+    # the shipped plan: the front comes down with the CoM behind the hinge, the rear lifts off
+    # with it in front (over the new base), by >= rolling.MIN_MARGIN (8 mm) in every roll
+    checks = rolling.balances()
+    assert [(b.roll, b.phase) for b in checks] == [
+        (k, ph) for k in (1, 2, 3, 4) for ph in ("lower", "raise")
+    ]
+    for b in checks:
+        assert b.margin >= rolling.MIN_MARGIN, b
+        assert b.ratio > 1.2, b
+    # the apex strut keeps the apex: every roll has it on the front node, as roll 1
+    assert [(r.opened, r.top) for r in rolling.plan(rolling.NODES, 4)] == [
+        ("s4", "top"), ("s1", "s4"), ("s2", "s1"), ("s3", "s2")
+    ]  # fmt: skip
+
+
+def test_balance_of_a_landed_roll_is_its_free_arms_alone() -> None:
+    # landed (p' down, r still down) the structure is symmetric about the hinge: the CoM
+    # offset is the two free struts' moments over the total mass (Table I: 4 x 310 g + 7 x 430 g)
+    pos = {k: v.copy() for k, v in rolling.NODES.items()}
+    roll = rolling.plan(pos, 1)[0]
+    conn = rolling.initial_conn()
+    conn["s4"][1] = None
+    pos["d"] = roll.p_new
+    nf = roll.normal
+    free = {"top": ("d", nf), "s4": ("a", nf)}  # both horizontal, forward
+    off, fwd, back = rolling.balance(pos, free, pos["b"], nf, conn)
+    l = EDGE / 2.0
+    r_in = EDGE * math.sqrt(3.0) / 2.0  # hinge to the rear node / to p'
+    expect = 0.430 * ((r_in + l) - (r_in - l)) / (4 * 0.310 + 7 * 0.430)
+    assert off == pytest.approx(expect, abs=1e-6)
+    assert fwd > back > 0.0
+
+
 def test_shipped_rolling_behaviour_is_the_generated_one_and_matches_fig18() -> None:
     assert _shipped_rolling() == rolling.behaviour_toml()
     beh = load_behaviour(
@@ -80,8 +114,9 @@ def test_fig18_rolls_four_times() -> None:
     assert rep.outcome == "done", rep.reason
     assert all(s.ok and s.matches for s in rep.steps)
     closes = [s for s in rep.steps if any(e.startswith("attach") for e in s.events)]
+    # each roll's apex strut captures the risen rear node (7 on a, 4 on b, 1 on c, 2 on a)
     assert [s.events for s in closes] == [
-        ["attach 4 upper 4"], ["attach 1 lower 1"], ["attach 2 lower 2"], ["attach 3 lower 3"]
+        ["attach 7 upper 1"], ["attach 4 upper 2"], ["attach 1 lower 3"], ["attach 2 lower 1"]
     ]  # fmt: skip
     assert rep.unintended == []
     assert rep.max_violation < 0.5e-3

@@ -9,10 +9,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from freesn_agent import quat
 from freesn_agent.control.arc import vehicle_axes
-from freesn_agent.control.hinge import HingeGang, HingePhase, HingeTurn, WheelBurst
+from freesn_agent.control.hinge import HingeGang, HingePhase, HingeTurn, WheelBurst, node_up
 from freesn_agent.control.kinematics import odometry_omega
 from freesn_agent.ids import Side
 
@@ -103,3 +104,47 @@ def test_gang_validates_its_members() -> None:
         assert "one body key per turn" in str(exc)
     else:
         raise AssertionError("a body list of the wrong length was accepted")
+
+
+def _tipping_gang(tip_deg: float | None) -> tuple[HingeGang, list[np.ndarray]]:
+    z0 = [np.array([0.5, 0.5, math.sqrt(0.5)]), np.array([0.5, -0.5, math.sqrt(0.5)])]
+    tip = None if tip_deg is None else math.radians(tip_deg)
+    turns = [
+        HingeTurn(Side.LOWER, U, quat.rotate(quat.from_axis_angle(U, 0.7), z), tip_max=tip)
+        for z in z0
+    ]
+    return HingeGang(turns, [4, 4]), [_strut(z, 0.0) for z in z0]
+
+
+def test_gang_fails_at_once_when_a_hinge_node_tips() -> None:
+    # Fig. 18's roll-2 failure: the rear should rise, the front (with the hinge nodes) turned
+    # back instead.  The nodes' attitudes (q_w_n, yaw included) tilt about the hinge line.
+    gang, qs = _tipping_gang(10.0)
+    yaw = quat.from_axis_angle([0.0, 0.0, 1.0], 0.8)  # a yaw of the node is no tip
+    level = [quat.from_axis_angle([0.0, 0.0, 1.0], 0.3), yaw]
+    assert gang.poll(0.0, qs, level)  # the first look: bursts start, attitudes recorded
+    assert not gang.watch([quat.mul(yaw, level[0]), level[1]])
+    assert not gang.watch([quat.mul(quat.from_axis_angle(U, math.radians(9.0)), level[0]), None])
+    assert not gang.failure
+    tipped = quat.mul(quat.from_axis_angle(U, math.radians(11.0)), level[0])
+    assert gang.watch([tipped, level[1]])  # mid-burst: failed now, not at the next look
+    assert gang.phase is HingePhase.FAILED and gang.done
+    assert gang.turns[0].failure.startswith("hinge node tipped 11.0 > 10 deg")
+    assert gang.turns[0].tilt == pytest.approx(math.radians(11.0), abs=1e-9)
+    assert gang.poll(100.0, qs, [tipped, level[1]]) == []
+
+
+def test_gang_without_tip_limit_ignores_the_nodes() -> None:
+    gang, qs = _tipping_gang(None)
+    level = [quat.from_axis_angle([0.0, 0.0, 1.0], 0.0)] * 2
+    gang.poll(0.0, qs, level)
+    flipped = quat.from_axis_angle(U, math.radians(150.0))
+    assert not gang.watch([flipped, flipped])
+    assert gang.phase is not HingePhase.FAILED
+
+
+def test_node_up_is_the_gravity_direction_in_the_node_frame() -> None:
+    rng = np.random.default_rng(3)
+    for q in quat.random(20, rng):
+        up = np.array(node_up(q))
+        assert np.allclose(quat.rotate(q, up), [0.0, 0.0, 1.0], atol=1e-12)

@@ -8,7 +8,14 @@ import pytest
 
 from freesn_agent.errors import ConfigError
 from freesn_agent.ids import Side
-from freesn_coordinator.library import Sequencer, candidates, load_library, match, parse_behaviour
+from freesn_coordinator.library import (
+    Sequencer,
+    candidates,
+    load_library,
+    match,
+    parse_behaviour,
+    toward,
+)
 from freesn_coordinator.topology import Topology
 
 L, U = Side.LOWER, Side.UPPER
@@ -192,3 +199,87 @@ def test_hinge_task_parses_unit_vectors_and_waits_for_its_report() -> None:
     seq.task_done(0)
     seq.poll(0.1)
     assert seq.state == "done"
+
+
+def _rolling_tetra(front: list[str] | None) -> dict[str, Any]:
+    """The tetrahedron + apex strut (as ``tetra-roll-step``), rolling over its front edge."""
+    head: dict[str, Any] = {"name": "roll-front"}
+    if front is not None:
+        head["front"] = front
+    return {
+        "behaviour": head,
+        "configuration": {
+            "nodes": ["a", "b", "c", "apex"],
+            "struts": [
+                {"name": "ab", "lower": "a", "upper": "b"},
+                {"name": "bc", "lower": "b", "upper": "c"},
+                {"name": "ca", "lower": "c", "upper": "a"},
+                {"name": "a_up", "lower": "a", "upper": "apex"},
+                {"name": "b_up", "lower": "b", "upper": "apex"},
+                {"name": "c_up", "lower": "c", "upper": "apex"},
+                {"name": "top", "lower": "apex"},
+            ],
+        },
+        "task": [{"kind": "wait", "seconds": 1.0}],
+    }
+
+
+def test_toward_puts_the_front_edge_ahead_of_the_travel() -> None:
+    """fig9's connections (the free strut on node 2, the apex) on a base triangle 1-3-4 laid
+    with node 4 at the rear (-x): travelling +x the edge 1-3 leads, b on the right (-y, node 1);
+    travelling at 120 deg the edge 3-4 leads, b = node 3; node order alone gives neither."""
+    import math
+
+    b = parse_behaviour(_rolling_tetra(["b", "c"]), "roll.toml")
+    maps = match(b, fig9_topology().graph)
+    assert len(maps) == 6  # the base triangle's six symmetries (the apex is fixed)
+    r, h = 0.197 / math.sqrt(3.0), 0.06
+    pos = {
+        4: (-r, 0.0, h),
+        1: (r / 2, -0.0985, h),
+        3: (r / 2, 0.0985, h),
+        2: (0.0, 0.0, h + 0.197 * math.sqrt(2.0 / 3.0)),
+    }
+    best = toward(b, maps, pos, (1.0, 0.0, 0.0))
+    assert dict(best[0].nodes) == {"a": 4, "b": 1, "c": 3, "apex": 2}
+    assert dict(maps[0].nodes) != dict(best[0].nodes)  # not what node order picks
+    # the mirror image (same front edge, b on the left) comes next, then the other edges
+    assert dict(best[1].nodes) == {"a": 4, "b": 3, "c": 1, "apex": 2}
+    assert {best[k].nodes["a"] for k in (2, 3, 4, 5)} == {1, 3}
+    turned = (math.cos(math.radians(120.0)), math.sin(math.radians(120.0)), 0.3)  # z ignored
+    assert dict(toward(b, maps, pos, turned)[0].nodes) == {"a": 1, "b": 3, "c": 4, "apex": 2}
+    # no front named, or a node without a position: the order is kept
+    plain = parse_behaviour(_rolling_tetra(None), "plain.toml")
+    assert toward(plain, maps, pos, (1.0, 0.0, 0.0)) == maps
+    assert toward(b, maps, {k: v for k, v in pos.items() if k != 1}, (1.0, 0.0, 0.0)) == maps
+
+
+@pytest.mark.parametrize(
+    ("front", "message"),
+    [(["b", "x"], r"behaviour\.front\[1\].*'x' is not a node"), ("b", "must be a list"),
+     (["b", "b"], "duplicates")],
+)  # fmt: skip
+def test_bad_front_is_refused(front: Any, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_behaviour(_rolling_tetra(front), "roll.toml")
+
+
+def test_toward_maps_fig17_with_d_ahead() -> None:
+    """The shipped fig17 behaviour fits its start configuration twice (a and d swap roles); its
+    ``front = ["d"]`` picks node 4 (at +x) for the drive along +x it is written for, node 1
+    for the other way."""
+    from freesn_lab import reconfiguring as rc
+
+    lib = {b.name: b for b in load_library()}
+    b = lib["reconfigure"]
+    assert b.front == ("d",)
+    t = Topology()
+    for sid, lo, up in rc.STRUTS.values():
+        t.connect(sid, L, rc.NODE_IDS[lo])
+        if up is not None:
+            t.connect(sid, U, rc.NODE_IDS[up])
+    maps = match(b, t.graph)
+    assert len(maps) == 2
+    pos = {rc.NODE_IDS[n]: p for n, p in rc.NODES.items()}
+    assert dict(toward(b, maps, pos, (1.0, 0.0, 0.0))[0].nodes) == {"a": 1, "b": 2, "c": 3, "d": 4}
+    assert toward(b, maps, pos, (-1.0, 0.0, 0.0))[0].nodes["d"] == 1

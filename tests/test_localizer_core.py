@@ -9,7 +9,7 @@ import pytest
 
 from freesn_agent.errors import ConfigError
 from freesn_agent.frames import frames
-from freesn_agent.grid import grid
+from freesn_agent.grid import grid, site_bits
 from freesn_agent.localizer.features import (
     N_FEATURES,
     Normalisation,
@@ -52,6 +52,22 @@ def test_dead_and_nan_sensors_are_zeroed_and_flagged(rng: np.random.Generator) -
     # other vertices keep their values
     assert np.count_nonzero(f[..., 9:12] == 0.0) == len(np.nonzero(tri == 7)[0]) + len(
         np.nonzero(tri == 3)[0]
+    )
+
+
+def test_one_frame_mask_and_sensor_bits(rng: np.random.Generator) -> None:
+    """A (42,) dead mask for one frame gives the same features as its (1, 42) form, and
+    ``site_bits`` (a report's ``sensor_ok``) sets bit m exactly for the live sensors m."""
+    b = rng.normal(0.0, 2e-3, (1, 42, 3))
+    dead = rng.random(42) < 0.2
+    m = check_mask(dead, 1)
+    assert m is not None and m.shape == (1, 42) and np.array_equal(m[0], dead)
+    f1, a1 = features(b, m, Normalisation())
+    f2, a2 = features(b, dead[None].copy(), Normalisation())
+    assert np.array_equal(f1, f2) and np.array_equal(a1, a2)
+    assert site_bits(~dead) == sum(1 << k for k in range(42) if not dead[k])
+    assert (
+        site_bits(np.ones(42, dtype=bool)) == (1 << 42) - 1 and site_bits(~np.ones(42, bool)) == 0
     )
 
 

@@ -109,3 +109,40 @@ def test_an_array_hidden_next_to_another_is_occluded_not_lost() -> None:
     for k in range(200, 230):
         gone += [e for e in tr.update(k * FRAME_S, np.array([a, b])) if e.kind == "vanish"]
     assert [e.track_id for e in gone] == [2]
+
+
+def test_predict_many_is_rodrigues_per_track() -> None:
+    """The vectorised prediction equals the scalar Rodrigues rotation of each track, and a track
+    without angular velocity keeps its fix exactly."""
+    from freesn_agent.localizer.tracker import predict_many
+
+    rng = np.random.default_rng(11)
+    p = _directions(rng, 6)
+    omega = np.cross(p, rng.normal(size=(6, 3))) * 0.3  # perpendicular to p, rad/s
+    omega[2] = 0.0
+    dt = rng.uniform(0.0, 0.2, 6)
+    got = predict_many(p, omega, dt)
+    for i in range(6):
+        w = math.sqrt(float(omega[i] @ omega[i]))
+        if w * dt[i] < 1e-12:
+            assert np.array_equal(got[i], p[i])
+            continue
+        a, axis = w * dt[i], omega[i] / w
+        ref = p[i] * math.cos(a) + np.cross(axis, p[i]) * math.sin(a)
+        assert np.allclose(got[i], ref / np.linalg.norm(ref), atol=1e-15)
+
+
+def test_ambiguous_gates_take_the_minimum_total_angle_pairing() -> None:
+    """Two tracks 10° apart, two detections each inside both gates: the pairing is the one with
+    the least total angle (7° + 6°), not the nearest-first one (4° + 17°)."""
+
+    def at(deg: float) -> list[float]:
+        return [math.cos(math.radians(deg)), math.sin(math.radians(deg)), 0.0]
+
+    tr = Tracker(max_angular_speed=10.0)  # gate 10 · 0.05 s + 5° ≈ 33.6°
+    tr.update(0.0, [at(0.0), at(10.0)])
+    ev = tr.update(FRAME_S, [at(4.0), at(-7.0)])
+    moves = {e.track_id: e.p_n for e in ev if e.kind == "move"}
+    assert sorted(moves) == [0, 1] and not [e for e in ev if e.kind != "move"]
+    assert np.allclose(moves[0], at(-7.0), atol=1e-12)
+    assert np.allclose(moves[1], at(4.0), atol=1e-12)

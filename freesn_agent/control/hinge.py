@@ -24,7 +24,12 @@ and their wheel speeds from Eq. 26 give the rigid turn, and ``u`` is constant in
 2. **turn**: the rigid turn by the remaining signed angle ``α`` about ``u`` (from ``z_V`` to the
    target, both projected on the plane normal to ``u``) at ``rate``, for ``|α| / rate``;
 3. repeat from 1 after each burst has settled, until ``|α| < tol``; more than ``max_rounds``
-   bursts fail the turn.  With an ``angle`` in place of a target the turn is one open-loop burst.
+   bursts fail the turn.  With a ``tip_max``, the turn also fails as soon as the node the
+   vehicle sits on has tilted more than that since the start (:meth:`HingeGang.watch`, from the
+   node's own attitude estimate): the wheels then turn the node — with everything held on its
+   side of the hinge — instead of the strut's far side (Fig. 18: a front triangle that turns
+   back about the hinge when the rear should rise), and pushing on would flip the structure.
+   With an ``angle`` in place of a target the turn is one open-loop burst.
    A last correction whose share about ``x_V`` (``|α · u·x_V|``) is under ``tol`` turns without
    re-aligning.
 
@@ -40,6 +45,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ..filters.common import VecLike
@@ -50,7 +56,15 @@ from .kinematics import body_to_wheel
 
 Vec3 = tuple[float, float, float]
 
-__all__ = ["HingeGains", "HingeGang", "HingePhase", "HingeTurn", "WheelBurst", "hinge_errors"]
+__all__ = [
+    "HingeGains",
+    "HingeGang",
+    "HingePhase",
+    "HingeTurn",
+    "WheelBurst",
+    "hinge_errors",
+    "node_up",
+]
 
 
 class HingePhase(enum.Enum):
@@ -104,6 +118,20 @@ def _unit(v: VecLike) -> Vec3:
     return (float(v[0]) / n, float(v[1]) / n, float(v[2]) / n)
 
 
+def node_up(q_up_n: VecLike) -> Vec3:
+    """The up direction (unit, in the node frame N) of a node whose orientation is ``q_up_n``
+    (``[w, x, y, z]``, N → a frame whose z is up: W, or the node's H frame, Sec. IV-A): the
+    third row of its rotation matrix, ``R(q)ᵀ ẑ``.  Its change is the node's tilt, whatever
+    its yaw does."""
+    w, x, y, z = (float(q_up_n[i]) for i in range(4))
+    return (2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+def _angle(a: Vec3, b: Vec3) -> float:
+    """Angle (rad) between unit vectors ``a`` and ``b``."""
+    return math.atan2(math.sqrt(_dot(_cross(a, b), _cross(a, b))), _dot(a, b))
+
+
 def hinge_errors(
     q_h_s: VecLike, side: Side, axis: VecLike, target: VecLike | None
 ) -> tuple[float, float, Vec3]:
@@ -138,9 +166,10 @@ class HingeTurn:
     frame of the node the vehicle sits on).  Without ``target``, ``angle`` (rad, about ``axis``)
     is turned open-loop in one burst after the alignment — for a turn the H frame does not see,
     e.g. a node rolling on the table under a strut that only translates.  ``other_attached``:
-    whether the strut's other side is on a node (then aligning steers it too).  Call
-    :meth:`poll` every control period; it returns the bursts to start now (each replaces the
-    side's previous one).
+    whether the strut's other side is on a node (then aligning steers it too).  ``tip_max``
+    (rad): the most the vehicle's node may tilt during the turn (checked by a
+    :class:`HingeGang` given the node's attitude; None: not checked).  Call :meth:`poll` every
+    control period; it returns the bursts to start now (each replaces the side's previous one).
     """
 
     def __init__(
@@ -153,6 +182,7 @@ class HingeTurn:
         other_attached: bool = True,
         gains: HingeGains = HingeGains(),
         spec: ModuleSpec = SPEC,
+        tip_max: float | None = None,
     ) -> None:
         self.side = side
         self.axis = _unit(axis)
@@ -161,6 +191,8 @@ class HingeTurn:
         self.target = None if target is None else _unit(target)
         self.angle = angle
         self.other_attached = other_attached
+        self.tip_max = tip_max
+        self.tilt = 0.0  # rad, the node's tilt since the start (when watched)
         self.gains = gains
         self.spec = spec
         self.phase = HingePhase.ALIGN
@@ -288,7 +320,8 @@ class HingeGang:
       best estimate: independent errors average down by √n); an open-loop member turns its
       own angle;
     * is done when every shared remaining angle is under ``tol``, failed after ``max_rounds``
-      bursts (alignments and turns, counted once for the gang).
+      bursts (alignments and turns, counted once for the gang), and failed at once when a
+      member with a ``tip_max`` sees its node tilt more than that (:meth:`watch`).
 
     ``bodies[k]``: a key naming the body member ``k`` turns (the node its far side holds; None:
     its own).  :meth:`poll` takes every member's ``q_h_s`` (same order) and returns the bursts
@@ -306,6 +339,7 @@ class HingeGang:
         self.rounds = 0
         self.failure = ""
         self._busy_until = -math.inf
+        self._up0: dict[int, Vec3] = {}  # member -> its node's up (N) at the first watch
 
     @property
     def done(self) -> bool:
@@ -314,6 +348,30 @@ class HingeGang:
     @property
     def busy_until(self) -> float:
         return self._busy_until
+
+    def watch(self, nodes: Sequence[VecLike | None]) -> bool:
+        """Check the members' nodes (``nodes[k]``: the attitude ``q_up_n`` of the node member
+        ``k``'s vehicle sits on, :func:`node_up`; None: unknown now) against their attitude at
+        the first look; whether the gang has failed.  A member with a ``tip_max`` whose node
+        tilted farther fails the gang at once, mid-burst: its node — and what is held on the
+        node's side of the hinge — turns instead of the strut's far side.  Call it at every
+        look, also while a burst runs (the caller stops the wheels on failure)."""
+        if self.phase is HingePhase.FAILED:
+            return True
+        for k, (t, q) in enumerate(zip(self.turns, nodes, strict=True)):
+            if t.tip_max is None or q is None:
+                continue
+            up = node_up(q)
+            up0 = self._up0.setdefault(k, up)
+            t.tilt = _angle(up0, up)
+            if t.tilt > t.tip_max and not t.failure:
+                t.phase = HingePhase.FAILED
+                t.failure = (
+                    f"hinge node tipped {math.degrees(t.tilt):.1f} > "
+                    f"{math.degrees(t.tip_max):.0f} deg: its side turned"
+                )
+                self.phase, self.failure = HingePhase.FAILED, t.failure
+        return self.phase is HingePhase.FAILED
 
     def shared_remaining(self, alphas: list[float]) -> list[float]:
         """Each member's remaining angle (rad) for this look: the mean over the closed-loop
@@ -329,10 +387,15 @@ class HingeGang:
                 out[k] = m
         return out
 
-    def poll(self, now: float, qs: list[VecLike]) -> list[tuple[int, WheelBurst]]:
+    def poll(
+        self, now: float, qs: Sequence[VecLike], nodes: Sequence[VecLike | None] | None = None
+    ) -> list[tuple[int, WheelBurst]]:
         """Look at every member's ``q_h_s`` (when the last burst settled), start the next bursts
-        (``(member index, burst)``)."""
+        (``(member index, burst)``); ``nodes``: the members' node attitudes for :meth:`watch`
+        (checked first, at every call)."""
         g = self.gains
+        if nodes is not None and self.watch(nodes):
+            return []
         if self.done or now < self._busy_until:
             return []
         looks = [t.look(q) for t, q in zip(self.turns, qs, strict=True)]

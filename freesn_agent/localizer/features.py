@@ -104,7 +104,7 @@ def check_mask(dead_mask: ArrayLike | None, n: int) -> NDArray[np.bool_] | None:
         return None
     m = np.asarray(dead_mask, dtype=bool)
     if m.shape == (N_SITES,):
-        m = np.broadcast_to(m, (n, N_SITES))
+        m = m[None] if n == 1 else np.broadcast_to(m, (n, N_SITES))  # one frame: a plain view
     if m.shape != (n, N_SITES):
         raise ConfigError(f"dead_mask must have shape (42,) or ({n}, 42), got {m.shape}")
     return m

@@ -127,14 +127,22 @@ def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
         from .refine import Refiner, RefineSettings
         from .residual import ResidualSearch
         from .response_model import ResponseModel
+        from .shell_cal import load_node_response
         from .strut_tables import StrutTables
 
         resp = _resolve(opts.response, opts.config_dir) if opts.response else DEFAULT_RESPONSE
         model = ResponseModel.load(resp)
+        settings = RefineSettings.from_meta(model.meta)
+        # a self-calibrated shell (.shell_cal, node-<id>.response.npz): its table and correction
+        node = load_node_response(cfg, opts, model)
+        if node is not None:
+            model = node.model
         # the file's settings (chosen by the lab), warm starts on: one frame stream per agent
-        refiner = Refiner(model, replace(RefineSettings.from_meta(model.meta), warm_deg=3.0))
+        refiner = Refiner(model, replace(settings, warm_deg=3.0))
         search = ResidualSearch(refiner)
-        tables = StrutTables(strut_tables_dir(cfg, opts))
+        tables = StrutTables(
+            strut_tables_dir(cfg, opts), correction=None if node is None else node.correction
+        )
     return Localizer.load(
         cfg.localizer_model or None,
         threshold=cfg.localizer_threshold,

@@ -14,6 +14,12 @@ a real strut is not symmetric) named ``strut-<id>-<lower|upper>.npz``; the agent
 ``<state directory>/struts/`` (:func:`.options.strut_tables_dir`).  A table is read the first
 time its strut is seen and kept; a missing file is remembered as missing (no file system call
 per frame).  A file that does not load is one :class:`~freesn_agent.errors.ConfigError`.
+
+A node whose shell was self-calibrated (:mod:`.shell_cal`) gives its ``correction`` — its own
+table minus the nominal one, ``(n_gap, n_theta, n_phi, 3)`` T — and it is added to every table
+read from the directory (tables given in ``tables`` are used as they are): a strut's variation
+and the node's shell are nearly independent corrections of the nominal field.  A strut whose
+array moved in its holder is re-calibrated by :mod:`.array_cal` (its table rewritten).
 """
 
 from __future__ import annotations
@@ -50,8 +56,10 @@ class StrutTables:
         directory: str | Path | None = None,
         tables: dict[tuple[int, int], ResponseModel] | None = None,
         match_deg: float = MATCH_DEG,
+        correction: NDArray[np.float32] | None = None,
     ) -> None:
         self.directory = Path(directory) if directory is not None else None
+        self.correction = correction
         self._cache: dict[tuple[int, int], ResponseModel | None] = {
             (int(k[0]), int(k[1])): v for k, v in (tables or {}).items()
         }
@@ -62,9 +70,10 @@ class StrutTables:
         key = (int(strut_id), int(side))
         if key not in self._cache:
             path = None if self.directory is None else self.directory / table_name(*key)
-            self._cache[key] = (
-                ResponseModel.load(path) if path is not None and path.is_file() else None
-            )
+            m = ResponseModel.load(path) if path is not None and path.is_file() else None
+            if m is not None and self.correction is not None:
+                m = _corrected(m, self.correction, path)
+            self._cache[key] = m
         return self._cache[key]
 
     def models_for(
@@ -88,3 +97,24 @@ class StrutTables:
             _, sid, side = ids[jj]
             out.append(self.get(int(sid), int(side)))
         return out if any(m is not None for m in out) else None
+
+
+def _corrected(m: ResponseModel, corr: NDArray[np.float32], path: Any) -> ResponseModel:
+    """``m`` plus the node's shell correction (module docstring), unfolded."""
+    if corr.shape != m.values.shape:
+        from ..errors import ConfigError
+
+        raise ConfigError(
+            f"{path}: table shape {m.values.shape} differs from the node's shell correction "
+            f"{corr.shape}"
+        )
+    return ResponseModel(
+        (m.values + corr).astype(np.float32),
+        m.gap,
+        m.theta_split,
+        m.dtheta_fine,
+        m.dtheta_coarse,
+        m.dphi,
+        False,
+        {**m.meta, "node_shell_correction": True},
+    )

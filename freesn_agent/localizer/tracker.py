@@ -7,7 +7,10 @@ only if it lies within the gate ``max_angular_speed · dt + gate_margin`` of the
 the pairing is the minimum-total-angle assignment (Hungarian, ``scipy.optimize.
 linear_sum_assignment``) over the gated pairs.  Unmatched detections open new tracks (``appear``);
 matched tracks report ``move``; a track unseen for ``vanish_after_s`` is dropped (``vanish``).
-Track ids are never reused.
+Track ids are never reused.  Per frame the tracks are handled as arrays — one Rodrigues
+prediction, one gate, one angular-velocity update for all of them (:func:`predict_many`) — and
+the Hungarian step runs only when some track or detection has two gated partners (otherwise the
+gated pairs are the assignment).
 
 Arrays that slide over a turning node: where a node can roll under connectors that keep their
 directions in W (a spherical joint at its centre, Sec. II, with nothing holding it), every array
@@ -73,16 +76,43 @@ class Track:
 
     def predict(self, now: float) -> F64:
         """Position ``(3,)`` at ``now``: last fix rotated by ``omega · (now − last_seen)``."""
-        dt = now - self.last_seen
-        w = np.linalg.norm(self.omega)
-        if w * dt < 1e-12:
-            return self.p_n
-        axis = self.omega / w
-        a = w * dt
-        p = self.p_n
-        # Rodrigues; the axis is perpendicular to p by construction
-        out: F64 = p * math.cos(a) + np.cross(axis, p) * math.sin(a)
-        return out / np.linalg.norm(out)
+        dt = np.array([now - self.last_seen])
+        out: F64 = predict_many(self.p_n[None], self.omega[None], dt)[0]
+        return out
+
+
+_I1, _I2 = np.array([1, 2, 0]), np.array([2, 0, 1])
+
+
+def _cross(a: F64, b: F64) -> F64:
+    """Row-wise cross product of ``(n, 3)`` arrays, ``a₁b₂ − a₂b₁, …`` as ``np.cross`` computes
+    it, without its axis handling (which costs more than the product at a few rows)."""
+    out: F64 = a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+    return out
+
+
+def _norms(v: F64) -> F64:
+    """Row norms ``(n,)`` of ``(n, 3)``."""
+    out: F64 = np.sqrt(np.einsum("ij,ij->i", v, v))
+    return out
+
+
+def predict_many(p: F64, omega: F64, dt: F64) -> F64:
+    """Constant-velocity prediction on the sphere for ``n`` tracks at once: fixes ``p`` ``(n, 3)``
+    (unit), angular velocities ``omega`` ``(n, 3)`` (rad/s, perpendicular to ``p`` by
+    construction), elapsed times ``dt`` ``(n,)`` (s) → ``(n, 3)`` unit vectors.  Rodrigues:
+    ``p cos a + (ω̂ × p) sin a`` with ``a = |ω| dt``; a track turning by less than 1e-12 rad keeps
+    its fix."""
+    w = _norms(omega)
+    a = w * dt
+    moving = ~(a < 1e-12)
+    every = bool(moving.all())
+    if not every and not moving.any():
+        return p
+    axis = omega / (w if every else np.where(w > 0.0, w, 1.0))[:, None]
+    q = p * np.cos(a)[:, None] + _cross(axis, p) * np.sin(a)[:, None]
+    out: F64 = q / _norms(q)[:, None]
+    return out if every else np.where(moving[:, None], out, p)
 
 
 class Tracker:
@@ -167,58 +197,78 @@ class Tracker:
         if q_prev_now is not None:
             self.rotate_frame(q_prev_now)
         if len(p):
-            p = p / np.linalg.norm(p, axis=1, keepdims=True)
+            p = p / _norms(p)[:, None]
 
         events: list[Event] = []
         ids = sorted(self._tracks)
+        trs = [self._tracks[i] for i in ids]
         matched_det: set[int] = set()
-        matched_trk: set[int] = set()
+        matched = np.zeros(len(ids), dtype=bool)
         if ids and len(p):
-            pred = np.array([self._tracks[i].predict(now) for i in ids])
-            dt = np.array([now - self._tracks[i].last_seen for i in ids])
-            gate = self.max_angular_speed * dt + self.gate_margin
-            hidden = np.array([self._tracks[i].occluded for i in ids])
+            age = now - np.array([tr.last_seen for tr in trs])  # (tracks,) s since each fix
+            fix = np.array([tr.p_n for tr in trs])
+            pred = predict_many(fix, np.array([tr.omega for tr in trs]), age)
+            hidden = np.array([tr.occluded for tr in trs])
             # an occluded track re-emerges next to where it hid
-            gate = np.where(
-                hidden, np.minimum(gate, self.occlusion_angle + 2 * self.gate_margin), gate
-            )
+            cap = np.where(hidden, self.occlusion_angle + 2 * self.gate_margin, np.inf)
+            gate = np.minimum(self.max_angular_speed * age + self.gate_margin, cap)
             ang = np.arccos(np.clip(pred @ p.T, -1.0, 1.0))  # (tracks, detections)
-            big = 1e6
-            cost = np.where(ang <= gate[:, None], ang, big)
-            rows, cols = linear_sum_assignment(cost)
-            for r, c in zip(rows, cols, strict=True):
-                if cost[r, c] >= big:
-                    continue
-                tr = self._tracks[ids[r]]
-                dtr = now - tr.last_seen
+            gated = ang <= gate[:, None]
+            if gated.sum(axis=0).max() <= 1 and gated.sum(axis=1).max() <= 1:
+                # no track or detection with two candidates (the usual frame): every gated pair
+                # is in the minimum-total-angle assignment, so it needs no Hungarian step
+                rows, cols = np.nonzero(gated)
+            else:
+                big = 1e6
+                cost = np.where(gated, ang, big)
+                rows, cols = linear_sum_assignment(cost)
+                ok = cost[rows, cols] < big
+                rows, cols = rows[ok], cols[ok]
+            # angular velocity from the last two fixes, all matched tracks at once: the axis
+            # p_old × p_new, the angle atan2(|×|, ·) over the time between the fixes (none for a
+            # track back from occlusion: its last fix is too old)
+            old, new = fix[rows], p[cols]
+            ax = _cross(old, new)
+            n = _norms(ax)
+            turn = np.arctan2(n, np.einsum("ij,ij->i", old, new))
+            dtr = np.where(hidden[rows], 0.0, age[rows])
+            spin = n > 1e-12
+            use = spin & (dtr > 0)
+            unit = np.divide(ax, n[:, None], out=np.zeros_like(ax), where=use[:, None])
+            omegas = unit * np.divide(turn, dtr, out=np.zeros_like(n), where=use)[:, None]
+            moved = zip(
+                rows.tolist(), cols.tolist(), (dtr > 0).tolist(), spin.tolist(), strict=True
+            )
+            for j, (r, c, timed, turned) in enumerate(moved):
+                tr = trs[r]
                 if tr.occluded:  # back in view: no velocity from a fix that old
-                    tr.occluded, dtr = False, 0.0
+                    tr.occluded = False
                     tr.omega = np.zeros(3)
-                if dtr > 0:
-                    ax = np.cross(tr.p_n, p[c])
-                    n = np.linalg.norm(ax)
-                    a = math.atan2(n, float(tr.p_n @ p[c]))
-                    tr.omega = ax / n * (a / dtr) if n > 1e-12 else np.zeros(3)
-                tr.p_n, tr.score, tr.last_seen = p[c].copy(), float(s[c]), now
+                if timed:
+                    tr.omega = omegas[j] if turned else np.zeros(3)
+                tr.p_n, tr.score, tr.last_seen = new[j].copy(), float(s[c]), now
                 tr.hits += 1
-                matched_det.add(int(c))
-                matched_trk.add(ids[r])
+                matched_det.add(c)
+                matched[r] = True
                 events.append(Event("move", tr.track_id, now, tr.p_n.copy(), tr.score))
         # hidden by a neighbour that was there while it was still seen (a track that opened
         # where this one was lost is this array found again: vanish and re-link, node.py)
-        seen = [self._tracks[i] for i in ids if i in matched_trk]
-        cos_occ = math.cos(self.occlusion_angle)
-        for i in ids:
-            tr = self._tracks[i]
-            if i in matched_trk or self.occlusion_angle <= 0.0:
-                continue
-            near = any(
-                float(tr.p_n @ o.p_n) >= cos_occ and o.first_seen < tr.last_seen for o in seen
-            )
-            if near:
+        if self.occlusion_angle > 0.0 and matched.any() and not matched.all():
+            seen = [trs[k] for k in np.flatnonzero(matched)]
+            lost = [trs[k] for k in np.flatnonzero(~matched)]
+            s_p = np.array([o.p_n for o in seen])
+            s_first = np.array([o.first_seen for o in seen])
+            l_p = np.array([tr.p_n for tr in lost])
+            l_last = np.array([tr.last_seen for tr in lost])
+            near = (
+                (l_p @ s_p.T >= math.cos(self.occlusion_angle))
+                & (s_first[None, :] < l_last[:, None])
+            ).any(axis=1)
+            for tr in (lost[k] for k in np.flatnonzero(near)):
                 if not tr.occluded:
                     tr.occluded, tr.omega = True, np.zeros(3)
                 tr.covered = now
+        matched_trk = {ids[k] for k in np.flatnonzero(matched)}
 
         def gone(tr: Track) -> bool:
             if not tr.occluded:

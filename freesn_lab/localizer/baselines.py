@@ -79,6 +79,13 @@ class Models:
             self._cache[key] = strut_model(key[0], self.variation_seed, Side(key[1]))
         return self._cache[key]
 
+    def true_models(
+        self, keys: Sequence[tuple[int, int]], d: LocalizerData, i: int
+    ) -> list[ResponseModel]:
+        """The tables of the true arrays ``keys`` ``[(strut, side)]`` of frame ``i`` as the
+        node knows them (oracle, CRLB): the calibrated strut tables."""
+        return [self.strut(s, sd) for s, sd in keys]
+
     def identify(self, p: F64, d: LocalizerData, i: int) -> list[ResponseModel]:
         """Per estimate ``p (n, 3)``: the table of the true array it belongs to (docstring)."""
         k = int(d.n_arrays[i])

@@ -172,8 +172,25 @@ def perturbed_table(
     tilt_deg: float = 0.0,
 ) -> ResponseTable:
     """A connector's response table with its array moved rigidly (module docstring); cached."""
-    tg = tgrid or TableGrid()
     R, shift = _motion(variation, side, shift_mm, tilt_deg)
+    return moved_table(variation, side, shell, R, shift, spec, tgrid)
+
+
+def moved_table(
+    variation: StrutVariation,
+    side: Side,
+    shell: ShellModel | None,
+    R: F64,
+    shift: F64,
+    spec: ModuleSpec = SPEC,
+    tgrid: TableGrid | None = None,
+) -> ResponseTable:
+    """A connector's response table with its array turned by ``R (3, 3)`` about the array's
+    centre and moved by ``shift (3,)`` (m), both in the array frame V: a magnet point ``x``
+    goes to ``R (x − c) + c + shift`` (``c`` the array centre at each gap); cached on disk."""
+    tg = tgrid or TableGrid()
+    R = np.asarray(R, dtype=np.float64)
+    shift = np.asarray(shift, dtype=np.float64)
     h = hashlib.sha256()
     h.update(
         json.dumps(
@@ -243,11 +260,17 @@ def case(
     struts: Sequence[int],
     variation_seed: int,
     n_nodes: int,
+    frame_seed: int | None = None,
     **kw: Any,
 ) -> LocalizerData:
     """Frames of ``cond`` (module docstring): readings as the agent's localizer would get them
-    (calibrated when ``cond.calibrate``; sensors the calibration flags are masked in ``dead``)."""
+    (calibrated when ``cond.calibrate``; sensors the calibration flags are masked in ``dead``).
+
+    ``seed`` makes the nodes (sensor errors, planted offsets, their zero-field calibration);
+    ``frame_seed`` (default ``seed``) the poses and noise: other frames of the *same* nodes —
+    the self-calibration's frames, disjoint from the evaluation's (:mod:`.selfcal_eval`)."""
     rng = np.random.default_rng([0xC0DE, seed])
+    fseed = seed if frame_seed is None else frame_seed
     shell = cond.shell()
     nodes = make_nodes(rng, n_nodes, cond.offset_mT * 1e-3)
     cals = calibrate_nodes(nodes, rng, shell) if cond.calibrate else None
@@ -276,12 +299,14 @@ def case(
             n_stuck = j + 1 if cond.stuck < 0 else cond.stuck
             n_dead = j + 1 if cond.dead < 0 else cond.dead
             parts.append(
-                generate(n, seed=seed + j, stuck_sensors=n_stuck, dead_sensors=n_dead, **common)
+                generate(n, seed=fseed + j, stuck_sensors=n_stuck, dead_sensors=n_dead, **common)
             )
         d = concat(parts)
         d.meta["variation_seed"] = variation_seed
     else:
-        d = generate(samples, seed=seed, stuck_sensors=cond.stuck, dead_sensors=cond.dead, **common)
+        d = generate(
+            samples, seed=fseed, stuck_sensors=cond.stuck, dead_sensors=cond.dead, **common
+        )
     if cals is not None:
         assert d.node is not None
         r = d.readings.astype(np.float64)

@@ -32,7 +32,10 @@ conditions of :data:`.conditions.ROBUSTNESS` — shell saturation κ × 0.5, arr
 or tilted 2° in their holders, a per-sensor offset of 0.5 and 2 mT (without and with
 calibration), 1–3 stuck sensors — each with RMS, p95, F1 of network, table-LM, hybrid and
 hybrid_nominal and the hybrid's fallback share.  The model errors are errors of the world against
-everything the estimators know (the tables are those of the nominal physics).
+everything the estimators know (the tables are those of the nominal physics).  After the nominal,
+κ × 0.5, shift and tilt rows comes the same condition ", self-calibrated" (:mod:`.selfcal_eval`:
+the node's shell and/or the strut's array calibrated on frames of their own, disjoint from the
+evaluated ones; ``--no-selfcal`` leaves these rows out), with what was estimated.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ from freesn_sim.progress import Progress
 from . import baselines as bl
 from .conditions import NOMINAL, ROBUSTNESS, Condition, case
 from .datafile import LocalizerData
+from .selfcal_eval import SELFCAL, selfcal_models
 
 EVAL_STRUTS = (100, 101, 102)
 ROBUST_STRUTS = (100,)
@@ -82,6 +86,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arrays", default="1,2,5,12", help="comma-separated array counts")
     p.add_argument("--robust-samples", type=int, default=300, help="frames per robustness row")
     p.add_argument("--no-robustness", action="store_true", help="skip the robustness suite")
+    p.add_argument(
+        "--no-selfcal",
+        action="store_true",
+        help="skip the robustness suite's after-self-calibration rows (.selfcal_eval)",
+    )
     p.add_argument("--seed", type=int, default=EVAL_SEED)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument(
@@ -266,7 +275,7 @@ class Evaluator:
             for i in range(nb):
                 alive = bl.usable(r[i], dead[i])
                 pose = bl.true_pose(d, i)
-                mods = [self.models.strut(s, sd) for s, sd in pose[3]]
+                mods = self.models.true_models(pose[3], d, i)
                 orc.append(bl.oracle(self.lm, r[i], alive, pose, mods))
             res["table_lm"] = {**_metrics(lm, sub), "cpu_ms_per_frame": round(1e3 * t_lm / nb, 1)}
             res["oracle"] = _metrics(orc, sub)
@@ -279,7 +288,7 @@ class Evaluator:
             acc: dict[str, list[float]] = {"white": [], "sensor": [], "strut": []}
             for i in range(nc):
                 pose = bl.true_pose(d, i)
-                mods = [self.models.strut(s, sd) for s, sd in pose[3]]
+                mods = self.models.true_models(pose[3], d, i)
                 c = bl.crlb(self.lm, r[i], bl.usable(r[i], dead[i]), pose, mods)
                 for k, v in c.items():
                     acc[k] += list(np.degrees(v))
@@ -303,6 +312,7 @@ def evaluate(
     seed: int = EVAL_SEED,
     log: Any = None,
     traces: dict[str, Any] | None = None,
+    selfcal: bool = True,
 ) -> dict[str, Any]:
     """All cases and the robustness suite (module docstring).  ``traces`` (filled if given):
     per case name, the network's matched true positions and errors (:meth:`Evaluator.run`)."""
@@ -324,7 +334,8 @@ def evaluate(
         "cases": [],
         "robustness": [],
     }
-    n_cases = 2 * len(arrays) + (len(ROBUSTNESS) if robust_samples > 0 else 0)
+    n_robust = len(ROBUSTNESS) + (sum(c.name in SELFCAL for c in ROBUSTNESS) if selfcal else 0)
+    n_cases = 2 * len(arrays) + (n_robust if robust_samples > 0 else 0)
     prog = Progress(n_cases, "eval localizer", unit="cases")
     for ci, n in enumerate(arrays):
         for dead in (False, True):
@@ -358,8 +369,35 @@ def evaluate(
             if log is not None:
                 log(json.dumps(row))
             prog.advance()
+            if selfcal and cond.name in SELFCAL:
+                row = selfcal_row(ev, cond, d, seed + 500 + j, robust_samples)
+                out["robustness"].append(row)
+                if log is not None:
+                    log(json.dumps(row))
+                prog.advance()
     prog.close()
     return out
+
+
+def selfcal_row(
+    ev: Evaluator, cond: Condition, d: LocalizerData, seed: int, baseline_frames: int
+) -> dict[str, Any]:
+    """The condition's frames ``d`` again after self-calibration (:mod:`.selfcal_eval`)."""
+    t0 = time.perf_counter()
+    models, info = selfcal_models(ev, cond, seed, ROBUST_STRUTS, EVAL_VARIATION_SEED, EVAL_NODES)
+    before = ev.models
+    ev.models = models
+    try:
+        res = ev.run(d, baseline_frames, 0)
+    finally:
+        ev.models = before
+    return {
+        "condition": f"{cond.name}, self-calibrated",
+        "samples": len(d),
+        **res,
+        "selfcal": info,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 def summary(res: dict[str, Any], command: str) -> dict[str, Any]:
@@ -377,6 +415,8 @@ def summary(res: dict[str, Any], command: str) -> dict[str, Any]:
                 out[k]["found"] = r[k]["found"]
         if "crlb_deg" in r:
             out["crlb_deg"] = r["crlb_deg"]
+        if "selfcal" in r:
+            out["selfcal"] = r["selfcal"]
         return out
 
     return {
@@ -461,6 +501,7 @@ def run(args: argparse.Namespace) -> int:
         args.seed,
         log,
         traces,
+        not getattr(args, "no_selfcal", False),
     )
     if args.plot is not None and traces is not None:
         for path in plot_cases(res, traces, args.plot):

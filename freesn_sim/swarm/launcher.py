@@ -155,6 +155,8 @@ class Swarm:
         self._epochs: dict[pm.ModuleId, int] = {}
         self.t_start = 0.0
         self.t_identified: float | None = None
+        #: when the start configuration was first identified whole (simulated s since t_start)
+        self.t_first_identified: float | None = None
         self.t_fused: float | None = None
         self.world_steps = 0
         self.changes = ChangeLog()
@@ -423,6 +425,8 @@ class Swarm:
                 continue
             if self.t_identified is None:
                 self.t_identified = now
+            if self.t_first_identified is None:
+                self.t_first_identified = now - self.t_start
             if self.t_fused is None and self.coordinator.core.fusion_runs > 0:
                 self.t_fused = now
             settled = self.t_fused is not None and now - self.t_fused >= self.opts.settle_after
@@ -448,6 +452,11 @@ class Swarm:
         res["wall_time_s"] = round(time.perf_counter() - self._wall0, 3)
         res["field_table_wall_s"] = round(self._wall_prep, 3)
         res["run_cpu_s"] = round(time.process_time() - self._cpu_run0, 3)
+        # identification_time_s: when the last edge of the final topology was first identified
+        # (after a behaviour or motions that is one the change made); this is the start's
+        res["start_identification_time_s"] = (
+            None if self.t_first_identified is None else round(self.t_first_identified, 3)
+        )
         res["changes"] = self.changes.as_list()
         res["phantom"] = phantom_edges(self.world, self.coordinator.core)
         res["static_position_rms_mm"] = self.changes.static_position_rms_mm
