@@ -64,6 +64,44 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_imu_arguments(p)
 
 
+def record_frames(
+    cfg: Any,
+    frames: int,
+    hz: float,
+    hal_ctx: Any = None,
+    sleep: Callable[[float], None] = time.sleep,
+) -> tuple[np.ndarray, int]:
+    """``frames`` magnetometer frames of node ``cfg`` read at ``hz`` through its HAL device,
+    ``(frames, 42, 3)`` T (NaN rows: sensors that failed), and the number of failed reads; at
+    most 10 failed reads per frame before one ``ConfigError`` naming the device (for
+    ``calibrate node`` and ``--shell``)."""
+    from .hal import HalContext, HalError, open_device
+
+    ctx = hal_ctx or HalContext(cfg.module_id, cfg.kind)
+    where = f"{cfg.source}: magnetometer"
+    try:
+        dev = open_device("magnetometer", cfg.devices["magnetometer"], ctx, where)
+    except HalError as exc:
+        raise ConfigError(f"{where}: cannot open: {exc}") from None
+    rec: list[np.ndarray] = []
+    failed = 0
+    try:
+        for i in range(11 * frames):  # bounded: at most 10 failed reads per frame
+            if len(rec) == frames:
+                break
+            if i:
+                sleep(1.0 / hz)
+            try:
+                rec.append(np.asarray(dev.read(), dtype=np.float64))
+            except (HalError, OSError):
+                failed += 1
+    finally:
+        dev.close()
+    if len(rec) < frames:
+        raise ConfigError(f"{where}: only {len(rec)} of {frames} frames read ({failed} failed)")
+    return np.stack(rec), failed
+
+
 def calibrate_node(
     cfg: Any,
     frames: int = 64,
@@ -79,7 +117,6 @@ def calibrate_node(
     Returns ``(calibration, path, written)``; ``written`` is False when the check failed and
     ``force`` was not given.
     """
-    from .hal import HalContext, HalError, open_device
     from .localizer.calibration import OFFSET_MAX, estimate
     from .localizer.options import calibration_path, localizer_options
 
@@ -93,29 +130,8 @@ def calibrate_node(
     path = Path(out) if out is not None else calibration_path(cfg, opts)[0]
     if path is None:
         raise ConfigError(f"{cfg.source}: no place for the offsets file: give --out")
-    ctx = hal_ctx or HalContext(cfg.module_id, cfg.kind)
-    where = f"{cfg.source}: magnetometer"
-    try:
-        dev = open_device("magnetometer", cfg.devices["magnetometer"], ctx, where)
-    except HalError as exc:
-        raise ConfigError(f"{where}: cannot open: {exc}") from None
-    rec: list[np.ndarray] = []
-    failed = 0
-    try:
-        for i in range(frames + 10 * frames):  # bounded: at most 10 failed reads per frame
-            if len(rec) == frames:
-                break
-            if i:
-                sleep(1.0 / hz)
-            try:
-                rec.append(np.asarray(dev.read(), dtype=np.float64))
-            except (HalError, OSError):
-                failed += 1
-    finally:
-        dev.close()
-    if len(rec) < frames:
-        raise ConfigError(f"{where}: only {len(rec)} of {frames} frames read ({failed} failed)")
-    cal = estimate(np.stack(rec), module=f"node:{cfg.module_id}")
+    rec, failed = record_frames(cfg, frames, hz, hal_ctx, sleep)
+    cal = estimate(rec, module=f"node:{cfg.module_id}")
     implausible = [m for m, why in cal.flagged.items() if why.startswith("implausible")]
     written = force or not implausible
     if written:

@@ -38,7 +38,7 @@ def calibrate_shell(
     """Record frames, choose the node's shell scale and write the node response file.
 
     Returns ``(choice, path)`` (:class:`~freesn_agent.localizer.shell_cal.KappaChoice`)."""
-    from .hal import HalContext, HalError, open_device
+    from .calibrate_cli import record_frames
     from .localizer.model import Localizer
     from .localizer.options import calibration_path, load_calibration, localizer_options
     from .localizer.shell_cal import KappaSet, NodeResponse, choose
@@ -59,29 +59,7 @@ def calibrate_shell(
         if cal_path is None:
             raise ConfigError(f"{cfg.source}: no place for the node response file: give --out")
         path = NodeResponse.path_for(cal_path)
-    ctx = hal_ctx or HalContext(cfg.module_id, cfg.kind)
-    where = f"{cfg.source}: magnetometer"
-    try:
-        dev = open_device("magnetometer", cfg.devices["magnetometer"], ctx, where)
-    except HalError as exc:
-        raise ConfigError(f"{where}: cannot open: {exc}") from None
-    rec: list[np.ndarray] = []
-    failed = 0
-    try:
-        for i in range(11 * frames):  # bounded: at most 10 failed reads per frame
-            if len(rec) == frames:
-                break
-            if i:
-                sleep(1.0 / hz)
-            try:
-                rec.append(np.asarray(dev.read(), dtype=np.float64))
-            except (HalError, OSError):
-                failed += 1
-    finally:
-        dev.close()
-    if len(rec) < frames:
-        raise ConfigError(f"{where}: only {len(rec)} of {frames} frames read ({failed} failed)")
-    r = np.stack(rec)
+    r, _ = record_frames(cfg, frames, hz, hal_ctx, sleep)
     if magcal is not None:
         r = magcal.apply(r)
     dead = ~np.isfinite(r).all(axis=2)

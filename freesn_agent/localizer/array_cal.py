@@ -128,17 +128,7 @@ class TiltSet:
             )
         out = [base]
         for v in (*self.first, *self.second):
-            out.append(
-                ResponseModel(
-                    v.astype(np.float32),
-                    base.gap,
-                    base.theta_split,
-                    base.dtheta_fine,
-                    base.dtheta_coarse,
-                    base.dphi,
-                    False,
-                )
-            )
+            out.append(base.with_values(v, meta={}))
         return out
 
     def save(self, path: str | Path, **meta: Any) -> None:
@@ -513,13 +503,4 @@ def bake(base: ResponseModel, tilts: TiltSet, fit: ArrayFit, **meta: Any) -> Res
         out[i] = (bv @ Q.T).reshape(base.n_theta, base.n_phi, 3)
     info = {**base.meta, **meta, "array_calibration": fit.to_dict()}
     info.pop("refine", None)
-    return ResponseModel(
-        out,
-        base.gap,
-        base.theta_split,
-        base.dtheta_fine,
-        base.dtheta_coarse,
-        base.dphi,
-        False,
-        info,
-    )
+    return base.with_values(out, meta=info)

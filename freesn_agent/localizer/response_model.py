@@ -34,7 +34,7 @@ from __future__ import annotations
 import bisect
 import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -255,6 +255,22 @@ class ResponseModel:
             self.values[:, :, : round(90.0 / self.dphi) + 1]
         )
         return out
+
+    def with_values(
+        self,
+        values: NDArray[np.floating[Any]],
+        *,
+        fold: bool = False,
+        meta: dict[str, Any] | None = None,
+    ) -> ResponseModel:
+        """A table on this one's grid (gaps, θ/φ steps) with other ``values`` (same layout;
+        ``fold``: the compact symmetric form) and ``meta`` (default: a copy of this one's)."""
+        return replace(
+            self,
+            values=np.asarray(values, dtype=np.float32),
+            fold=fold,
+            meta=dict(self.meta) if meta is None else meta,
+        )
 
     def save(self, path: str | Path) -> None:
         meta = {**self.meta, **self.grid_meta()}

@@ -101,16 +101,7 @@ class KappaSet:
         vals = ((1.0 - w) * a.values + w * b.values).astype(np.float32)
         if a.fold:  # keep the compact form: a blend of symmetric tables is symmetric
             vals = np.ascontiguousarray(vals[:, :, : round(90.0 / a.dphi) + 1])
-        return ResponseModel(
-            vals,
-            a.gap,
-            a.theta_split,
-            a.dtheta_fine,
-            a.dtheta_coarse,
-            a.dphi,
-            a.fold,
-            {**self.nominal.meta, **(meta or {})},
-        )
+        return a.with_values(vals, fold=a.fold, meta={**self.nominal.meta, **(meta or {})})
 
     def save(self, path: str | Path, **meta: Any) -> None:
         m0 = self.models[0]

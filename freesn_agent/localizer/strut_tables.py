@@ -108,13 +108,4 @@ def _corrected(m: ResponseModel, corr: NDArray[np.float32], path: Any) -> Respon
             f"{path}: table shape {m.values.shape} differs from the node's shell correction "
             f"{corr.shape}"
         )
-    return ResponseModel(
-        (m.values + corr).astype(np.float32),
-        m.gap,
-        m.theta_split,
-        m.dtheta_fine,
-        m.dtheta_coarse,
-        m.dphi,
-        False,
-        {**m.meta, "node_shell_correction": True},
-    )
+    return m.with_values(m.values + corr, meta={**m.meta, "node_shell_correction": True})

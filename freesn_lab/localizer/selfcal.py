@@ -129,16 +129,7 @@ def _rot_vec(w: F64) -> F64:
 
 def corrected(model: ResponseModel, node: NodeResponse) -> ResponseModel:
     """``model`` with the node's shell correction added (as :class:`StrutTables` does)."""
-    return ResponseModel(
-        (model.values + node.correction).astype(np.float32),
-        model.gap,
-        model.theta_split,
-        model.dtheta_fine,
-        model.dtheta_coarse,
-        model.dphi,
-        False,
-        dict(model.meta),
-    )
+    return model.with_values(model.values + node.correction)
 
 
 def planted_motion(
