@@ -16,7 +16,9 @@ reference machine is shared), so ``numpy_over_onnxruntime`` is a same-run ratio.
   (``freesn_agent.localizer.residual``: what ``refine = true`` runs on a node); ``twelve_arrays``:
   cold frames of 12 arrays on a node, refinement without and with the search;
 * ``cold_split``: where a cold one-array frame's time goes — features, network, post-processing
-  (threshold, Eq. 3–5, NMS) and refinement, each timed alone on the same frames (onnxruntime);
+  (threshold, Eq. 3–5, NMS) and refinement, each timed alone on the same frames (onnxruntime),
+  and the refinement's two parts: the start grid and the Levenberg–Marquardt iterations from its
+  best start (with the number of field evaluations, the last without a Jacobian);
 * ``table_lm``: the physics baseline of the evaluation (no network), for scale.
 
 Budget (docs/ARCHITECTURE.md, issue 14): pipeline ≥ 1,000 frames/s on one core, p99 ≤ 2 ms; the
@@ -158,8 +160,28 @@ def run() -> dict[str, Any]:
             refiner.refine, [(f[0], a, d) for f, a, d in zip(one, alive1, det1, strict=True)]
         ),
     }
+    # the refinement's own parts on the same frames: the start grid, then Levenberg–Marquardt
+    # from the grid's best start (what Refiner.fit runs for one array of a nominal table)
+    s_ = refiner.settings
+    prep = []
+    for f, a, d in zip(one, alive1, det1, strict=True):
+        if len(d) == 0:
+            continue
+        fin = np.isfinite(f[0])
+        meas = np.where(fin, f[0], 0.0)
+        use = fin & a[:, None] & (np.abs(meas) < s_.clip)
+        p0 = d.p_n / np.linalg.norm(d.p_n, axis=1, keepdims=True)
+        prep.append((meas, use, p0, [model] * len(p0)))
+    starts = [refiner._start(*q) for q in prep]
+    n_iter = [s_.max_iter + s_.iter_per_array * (len(q[2]) - 1) for q in prep]
+    lm_args = [(*q[:3], h, g, q[3], n) for q, (h, g), n in zip(prep, starts, n_iter, strict=True)]
     out["cold_split"] = {
         **{k: round(1e3 * float(v.mean()), 4) for k, v in parts.items()},
+        "refinement_start_grid": round(1e3 * float(_cpu(refiner._start, prep).mean()), 4),
+        "refinement_lm": round(1e3 * float(_cpu(refiner._lm, lm_args).mean()), 4),
+        "lm_evaluations_mean": round(
+            float(np.mean([refiner._lm(*a).iterations for a in lm_args])), 3
+        ),
         "unit": "ms per frame (mean, process CPU)",
     }
     # ---- 12 arrays on a node, cold frames: refinement without / with the residual search

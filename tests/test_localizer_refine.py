@@ -84,7 +84,9 @@ def test_response_file_round_trip_and_refusals(tmp_path: Path, shipped: Response
         ResponseModel.load(bad)
 
 
-def _run(loc: Localizer, ref: Refiner, d: object, calibrated: bool) -> tuple[dict, dict, float]:
+def _run(
+    loc: Localizer, ref: Refiner, d: object, calibrated: bool
+) -> tuple[dict[str, float], dict[str, float], float]:
     models = bl.Models(1)
     net, hyb, fb, n = [], [], 0, 0
     for i in range(len(d.readings)):  # type: ignore[attr-defined]
@@ -185,3 +187,71 @@ def test_refine_key_builds_the_refining_localizer(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"localizer\.refine"):
         parse_options({"refine": "yes"}, "n.toml", tmp_path)
     assert nominal_model().fold
+
+
+def test_fit_kernels_match_their_references(shipped: ResponseModel) -> None:
+    """The LM's fused field + Jacobian (``ResponseModel.field_jacobian``) against the lookup and
+    its gradient assembled the long way and against central differences; the basis, Rodrigues
+    and solve shortcuts against the project's / numpy's / scipy's versions."""
+    from scipy.spatial.transform import Rotation
+
+    from freesn_agent.frames import frames as sensor_frames
+    from freesn_agent.frames import tangent_basis
+    from freesn_agent.grid import grid
+    from freesn_agent.localizer import refine as rf
+
+    rng = np.random.default_rng(11)
+    ref = Refiner(shipped)
+    k = 6
+    p = random_unit(rng, k)
+    p[0] = (0.0, 0.0, 1.0)  # a pole: the reference turns to x
+    h, g = rng.uniform(-math.pi, math.pi, k), rng.uniform(0.0, 0.0055, k)
+    B, J = ref.field_and_jacobian(p, h, g)  # (k, 42, 3), (k, 42, 3, 4)
+    n, e = tangent_basis(p)
+    np.testing.assert_allclose(np.stack(rf._basis(p)), np.stack([n, e]), rtol=0, atol=1e-15)
+    R = np.stack([np.cos(h)[:, None] * n + np.sin(h)[:, None] * e, p], axis=2)
+    R = np.concatenate([R[:, :, :1], np.cross(p, R[:, :, 0])[:, :, None], R[:, :, 1:]], axis=2)
+    sites, R_n_m = grid().sites, sensor_frames().R_n_m
+    Q = np.einsum("sji,ajk->asik", R_n_m, R)  # array frame -> sensor frame (k, 42, 3, 3)
+
+    def field(Rs: np.ndarray, gs: np.ndarray) -> np.ndarray:
+        v = np.einsum("sj,ajk->ask", sites, Rs).reshape(-1, 3)
+        bv = shipped.lookup(v, np.repeat(gs, 42)).reshape(len(Rs), 42, 3)
+        out: np.ndarray = np.einsum("sji,ajk,ask->asi", R_n_m, Rs, bv)
+        return out
+
+    np.testing.assert_allclose(B, field(R, g), rtol=0, atol=1e-15)
+    # ∂B/∂ω = −[B]× + (dB/dv)[v]× in the array frame, from lookup_grad
+    v = np.einsum("sj,ajk->ask", sites, R).reshape(-1, 3)
+    b, D, bg = shipped.lookup_grad(v, np.repeat(g, 42))
+
+    def skew(x: np.ndarray) -> np.ndarray:  # [x]× (N, 3, 3)
+        out = np.zeros((len(x), 3, 3))
+        out[:, 0, 1], out[:, 0, 2], out[:, 1, 2] = -x[:, 2], x[:, 1], -x[:, 0]
+        return out - np.transpose(out, (0, 2, 1))
+
+    jw = -skew(b) + D @ skew(v)
+    want = np.concatenate([jw, 1e-3 * bg[:, :, None]], axis=2).reshape(k, 42, 3, 4)
+    ok = (1.0 - v[:, 2] ** 2 > 1e-6).reshape(k, 42)  # not at the array's pole (θ = 0: e_θ, e_φ)
+    np.testing.assert_allclose(J[ok], (Q @ want)[ok], rtol=0, atol=1e-12 * np.abs(J).max())
+    # central differences of the interpolant (piecewise: a few cells are crossed)
+    eps = 1e-7
+    for c in range(4):
+        d = np.zeros((k, 3))
+        if c < 3:
+            d[:, c] = eps
+            num = (field(R @ rf._expm(d), g) - field(R @ rf._expm(-d), g)) / (2 * eps)
+        else:
+            num = (field(R, g + 1e-3 * eps) - field(R, g - 1e-3 * eps)) / (2 * eps)
+        err = np.abs(num - J[..., c]).max(axis=2) / (np.abs(J[..., c]).max(axis=2) + 1e-7)
+        assert np.percentile(err, 95) < 1e-4, (c, np.percentile(err, 95))
+    w = rng.normal(0.0, 0.3, (20, 3))
+    w[0] = 0.0
+    np.testing.assert_allclose(rf._expm(w), Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15)
+    A = rng.normal(size=(7, 7))
+    A = A @ A.T + np.eye(7)
+    rhs = rng.normal(size=7)
+    x = rf._solve(A, rhs)
+    assert x is not None
+    np.testing.assert_allclose(x, np.linalg.solve(A, rhs), rtol=1e-12, atol=0)
+    assert rf._solve(np.zeros((3, 3)), np.ones(3)) is None

@@ -34,7 +34,11 @@ The threshold ``max_rms`` in the shipped ``models/response.npz`` was chosen by t
 selection set of its own (``freesn_lab.localizer.response_file``: the 99th percentile of the
 residual on in-model frames; the evaluation never uses that set).  The response model is data
 (:class:`~.response_model.ResponseModel`); the agent imports no simulator.  Cost per frame:
-``bench/bench_localizer.py`` (``pipeline_refined``).
+``bench/bench_localizer.py`` (``pipeline_refined``; ``cold_split`` splits the start grid from the
+iterations).  At one to a few arrays a frame is a few hundred numpy calls on arrays of ~100
+elements, so the inner loop is written for the call count: one fused field + Jacobian kernel
+(:meth:`.ResponseModel.field_jacobian`), ``take`` for gathers, LAPACK's gesv without numpy's
+wrapper, plain Python for the per-array 3 × 3 maths (:func:`_basis`, :func:`_expm`).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dgesv as _gesv
 
 from ..frames import frames
 from ..grid import grid
@@ -97,6 +102,10 @@ class RefineSettings:
         return out
 
 
+#: the start grid: headings, gap index and gap per start, [n e p] → R_n_v per start, gaps (m)
+_Grid = tuple[F64, NDArray[np.int64], F64, F64, tuple[float, ...]]
+
+
 @dataclass
 class Fit:
     """Result of :meth:`Refiner.fit` for ``k`` arrays."""
@@ -119,27 +128,38 @@ class Fit:
     pred: F64 | None = None  # (42, 3) T sensor frames: the fitted field, background included
 
 
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-#: ``[x]×`` = ``x @ _SKEW`` reshaped: ``[x]×_ij = −ε_ijk x_k``
-_SKEW = -np.transpose(_EPS, (2, 0, 1)).reshape(3, 9)
+def _solve(A: F64, b: F64) -> F64 | None:
+    """``A⁻¹ b`` by LAPACK's gesv (LU, partial pivoting: what ``np.linalg.solve`` calls, without
+    its ≈ 9 µs of wrapping), None when ``A`` is singular."""
+    _, _, x, info = _gesv(A, b)
+    return None if info != 0 else np.asarray(x)
 
 
-def _skew(x: F64) -> F64:
-    """``[x]×`` ``(..., 3, 3)`` of vectors ``(..., 3)`` (one matmul)."""
-    out: F64 = (x @ _SKEW).reshape(*x.shape, 3)
-    return out
+def _clip(x: F64, lim: float) -> None:
+    """``x`` clipped to ``[−lim, lim]`` in place (two ufuncs; ``np.clip`` costs 5× here)."""
+    np.minimum(x, lim, out=x)
+    np.maximum(x, -lim, out=x)
 
 
 def _expm(w: F64) -> F64:
-    """Rotation matrices ``(n, 3, 3)`` of rotation vectors ``w (n, 3)`` (Rodrigues)."""
-    th = np.linalg.norm(w, axis=1)[:, None, None]
-    K = _skew(w)
-    safe = np.maximum(th, 1e-12)
-    a = np.where(th < 1e-8, 1.0, np.sin(safe) / safe)
-    b = np.where(th < 1e-8, 0.5, (1.0 - np.cos(safe)) / safe**2)
-    out: F64 = np.eye(3) + a * K + b * np.matmul(K, K)
+    """Rotation matrices ``(n, 3, 3)`` of rotation vectors ``w (n, 3)`` (Rodrigues,
+    ``I + sin θ/θ [w]× + (1 − cos θ)/θ² [w]×²``).
+
+    Plain Python per row: ``n`` is the number of arrays of a frame (≤ 12), where the dozen numpy
+    calls of the vectorised form cost more than the arithmetic."""
+    out = np.empty((len(w), 3, 3))
+    for i, (x, y, z) in enumerate(w.tolist()):
+        th = math.sqrt(x * x + y * y + z * z)
+        if th < 1e-8:
+            a, b = 1.0, 0.5
+        else:
+            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+        xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+        out[i] = (
+            (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y),
+            (b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x),
+            (b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)),
+        )
     return out
 
 
@@ -165,7 +185,24 @@ def _heading(p: F64, x: F64) -> F64:
 
 
 def _basis(p: F64) -> tuple[F64, F64]:
-    """:func:`~freesn_agent.frames.tangent_basis` of unit vectors ``p (k, 3)`` (north, east)."""
+    """:func:`~freesn_agent.frames.tangent_basis` of unit vectors ``p (k, 3)`` (north, east).
+
+    Away from the poles north is ``(z − p_z p)/|·|`` and east ``n × p = (z × p)/|·|``
+    ``= (−p_y, p_x, 0)/|·|``; at a pole the reference is x (:func:`_basis_ref`).  Plain Python
+    per row, as :func:`_expm`."""
+    n, e = np.empty_like(p), np.zeros_like(p)
+    for i, (x, y, z) in enumerate(p.tolist()):
+        if abs(z) > 1.0 - 1e-12:
+            return _basis_ref(p)
+        nx, ny, nz = -z * x, -z * y, 1.0 - z * z
+        inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
+        n[i] = (nx * inv, ny * inv, nz * inv)
+        e[i, 0], e[i, 1] = -y * inv, x * inv
+    return n, e
+
+
+def _basis_ref(p: F64) -> tuple[F64, F64]:
+    """:func:`_basis` with a reference vector per row (z, or x at a pole)."""
     polar = np.abs(p[:, 2]) > 1.0 - 1e-12
     ref = np.zeros_like(p)
     ref[:, 2] = 1.0
@@ -182,6 +219,8 @@ def _basis(p: F64) -> tuple[F64, F64]:
 def _groups(models: Sequence[ResponseModel]) -> list[tuple[ResponseModel, B64]]:
     """Arrays sharing a response model: ``[(model, mask)]``."""
     ids = [id(m) for m in models]
+    if all(i == ids[0] for i in ids):
+        return [(models[0], np.ones(len(ids), dtype=bool))]
     out = []
     for i in dict.fromkeys(ids):
         sel = np.array([j == i for j in ids])
@@ -204,7 +243,10 @@ class Refiner:
         self.R_m_n = np.ascontiguousarray(np.transpose(self.R_n_m, (0, 2, 1)))
         s = self.settings
         self._noise = np.array([s.noise_xy, s.noise_xy, s.noise_z]) ** 2 + s.offset_sigma**2
+        self._noise_flat = np.tile(self._noise, 42)  # (126,) per sensor axis
         self._cos_near = math.cos(math.radians(s.near_deg))
+        self._e2_cap = (10.0 * s.huber) ** 2
+        self._grids: dict[bool, _Grid] = {}
         self.last: Fit | None = None  # diagnostics of the last refine() call
         self._prev: Fit | None = None  # accepted fits of the last call (warm starts)
         self._prev_models: list[int] = []  # id() of their response models
@@ -226,33 +268,32 @@ class Refiner:
         at the sensors ``sensors`` (default all 42)."""
         sites = self.sites if sensors is None else self.sites[sensors]
         v = np.matmul(sites, R)  # (n, s, 3): Rᵀ s, sensor directions in each array frame
-        bv = np.empty(v.shape)
-        for mdl, sel in _groups(models):
-            bv[sel] = mdl._eval(v[sel], gap[sel], False)[0]
+        groups = _groups(models)
+        if len(groups) == 1:
+            bv = groups[0][0]._eval(v, gap, False)[0]
+        else:
+            bv = np.empty(v.shape)
+            for mdl, sel in groups:
+                bv[sel] = mdl._eval(v[sel], gap[sel], False)[0]
         out: F64 = np.matmul(bv, np.transpose(R, (0, 2, 1)))  # R bv
         return out
 
     def _field_grad(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> tuple[F64, F64]:
         """Sensor-frame field ``(n, 42, 3)`` of each array and its Jacobian ``(n, 42, 3, 4)``
         with respect to ``(ω_x, ω_y, ω_z, gap mm)``, ``R ← R Exp(ω)`` (rotation in the array
-        frame: ω_x, ω_y tilt p_n towards −y_V / +x_V, ω_z turns the heading)."""
+        frame: ω_x, ω_y tilt p_n towards −y_V / +x_V, ω_z turns the heading;
+        :meth:`.ResponseModel.field_jacobian`)."""
         v = np.matmul(self.sites, R)  # (n, 42, 3)
-        n = len(R)
-        B = np.empty((n, 42, 3))
-        J = np.empty((n, 42, 3, 4))
-        for mdl, sel in _groups(models):
-            b, bt, bp, e_t, e_p, g = mdl._eval(v[sel], gap[sel], True)
-            B[sel] = b
-            # ∂B_v/∂ω_k = e_k × B − (dB/dv)(e_k × v), with dB/dv = B_θ e_θᵀ + B_φ' e_φᵀ and
-            # e_θᵀ[v]× = −e_φᵀ, e_φᵀ[v]× = e_θᵀ:  −[B]× + B_φ' e_θᵀ − B_θ e_φᵀ  (columns k)
-            J[sel, ..., :3] = (
-                bp[..., :, None] * e_t[..., None, :]
-                - bt[..., :, None] * e_p[..., None, :]
-                - _skew(b)
-            )
-            J[sel, ..., 3] = 1e-3 * g  # per mm
+        groups = _groups(models)
+        if len(groups) == 1:
+            M = groups[0][0].field_jacobian(v, gap, 1e-3)  # (n, 42, 3, 5), gap per mm
+        else:
+            M = np.empty((len(R), 42, 3, 5))
+            for mdl, sel in groups:
+                M[sel] = mdl.field_jacobian(v[sel], gap[sel], 1e-3)
         Q = np.matmul(self.R_m_n[None], R[:, None])  # (n, 42, 3, 3): array frame -> sensor m
-        return np.matmul(Q, B[..., None])[..., 0], np.matmul(Q, J)
+        QM = np.matmul(Q, M)
+        return QM[..., 4], QM[..., :4]
 
     def field_and_jacobian(
         self, p: F64, heading: F64, gap: F64, models: Sequence[ResponseModel | None] | None = None
@@ -271,32 +312,42 @@ class Refiner:
     ) -> tuple[F64, F64]:
         """Best (heading, gap) per array on the start grid, judged on its near sensors."""
         s = self.settings
-        symmetric = all(m.fold for m in models)
-        nh = s.headings if symmetric else 2 * s.headings
-        hs = np.arange(nh) * ((math.pi if symmetric else 2.0 * math.pi) / nh)
-        gaps = tuple(g * 1e-3 for g in s.gaps_mm)
-        gs = np.asarray(gaps)
-        H = np.repeat(hs, len(gs))
-        K = np.tile(np.arange(len(gs)), nh)  # start gaps: the table sliced there once
-        G = gs[K]
-        c, sh = np.cos(H)[:, None], np.sin(H)[:, None]
+        H, K, G, M, gaps = self._grid(all(m.fold for m in models))
         n_, e_ = _basis(p0)
+        F = np.stack([n_, e_, p0], axis=2)  # (k, 3, 3) columns north, east, p
         out_h, out_g = np.empty(len(p0)), np.empty(len(p0))
         for j, p in enumerate(p0):
             near = np.flatnonzero((self.sites @ p) > self._cos_near)
-            R = np.empty((len(H), 3, 3))  # vehicle_matrix(p, H): x = c n + s e, y = p × x
-            R[:, :, 0] = c * n_[j] + sh * e_[j]
-            R[:, :, 1] = sh * n_[j] - c * e_[j]
-            R[:, :, 2] = p
-            v = np.matmul(self.sites[near], R)  # (c, s, 3) sensor directions, array frames
-            bv = models[j].lookup_slices(v, K, gaps)
+            R = np.matmul(F[j], M)  # vehicle_matrix(p, H): x = c n + s e, y = p × x
+            v = np.matmul(self.sites.take(near, axis=0), R)  # (c, s, 3) sensor directions
+            bv = models[j].lookup_slices(v, K, gaps)  # (c, s, 3) array frames
             f = np.matmul(bv, np.transpose(R, (0, 2, 1)))  # (c, s, 3) node frame
-            fs = np.matmul(self.R_m_n[near], f[..., None])[..., 0]
+            fs = np.matmul(self.R_m_n.take(near, axis=0), f[..., None])[..., 0]
             sig2 = self._noise + (s.rel_error**2) * (fs * fs).sum(-1, keepdims=True)
-            e2 = np.minimum((fs - meas[near]) ** 2 / sig2, (10.0 * s.huber) ** 2)  # robust
-            best = int(np.argmin((e2 * use[near]).sum(axis=(1, 2))))
+            e2 = np.minimum((fs - meas.take(near, axis=0)) ** 2 / sig2, self._e2_cap)  # robust
+            best = int(np.argmin((e2 * use.take(near, axis=0)).sum(axis=(1, 2))))
             out_h[j], out_g[j] = H[best], G[best]
         return out_h, out_g
+
+    def _grid(self, symmetric: bool) -> _Grid:
+        """The start grid (cached): headings ``H``, gap index ``K`` and gap ``G`` (m) per start,
+        ``M (starts, 3, 3)`` with ``[n e p] M = R_n_v`` (x = cos H n + sin H e, y = p × x) and
+        the gaps (m) — over 180° for a symmetric table."""
+        if symmetric not in self._grids:
+            s = self.settings
+            nh = s.headings if symmetric else 2 * s.headings
+            hs = np.arange(nh) * ((math.pi if symmetric else 2.0 * math.pi) / nh)
+            gaps = tuple(g * 1e-3 for g in s.gaps_mm)
+            gs = np.asarray(gaps)
+            H = np.repeat(hs, len(gs))
+            K = np.tile(np.arange(len(gs)), nh)  # start gaps: the table sliced there once
+            M = np.zeros((len(H), 3, 3))
+            M[:, 0, 0] = np.cos(H)
+            M[:, 1, 1] = -np.cos(H)
+            M[:, 1, 0] = M[:, 0, 1] = np.sin(H)
+            M[:, 2, 2] = 1.0
+            self._grids[symmetric] = (H, K, gs[K], M, gaps)
+        return self._grids[symmetric]
 
     def fit(
         self,
@@ -330,7 +381,7 @@ class Refiner:
         gap0 = g0 if gap0 is None else np.asarray(gap0, dtype=np.float64)
         fit = self._lm(meas, use, p0, heading0, gap0, mods, n_iter)
         bad = fit.rms_near > s.restart_rms
-        if bad.any() and k > 1:
+        if k > 1 and bad.any():
             # a start spoiled by a neighbour's field: start those arrays again on the readings
             # minus the other arrays' fitted fields, then fit everything again
             others = self._field(_rot(fit), fit.gap, mods)  # (k, 42, 3) node frame
@@ -345,9 +396,9 @@ class Refiner:
         # an asymmetric (calibrated) array's field is nearly symmetric under a half turn: the
         # start grid cannot tell ψ from ψ + π at the network's position — try the other branch
         # of each such array (the others held at their fit) and keep it if the frame fits better
-        for j in np.flatnonzero([not m.fold for m in mods]):
+        for ja in [i for i, m in enumerate(mods) if not m.fold]:
             h = fit.heading.copy()
-            h[j] += np.pi
+            h[ja] += np.pi
             alt = self._lm(meas, use, fit.p_n, h, fit.gap, mods, n_iter)
             if alt.cost < fit.cost:
                 fit = alt
@@ -381,14 +432,14 @@ class Refiner:
         rows = np.flatnonzero(use.ravel())
         sens = rows // 3
         meas_r = meas.ravel()[rows]
-        noise_r = np.broadcast_to(self._noise, (42, 3)).ravel()[rows]
+        noise_r = self._noise_flat.take(rows)
         Rmn = self.R_m_n.reshape(126, 3)
-        Ju = Rmn[rows]  # ∂b_s/∂u (n_obs, 3)
+        Jr0 = np.zeros((len(rows), 4 * k + 3))
+        Jr0[:, 4 * k :] = Rmn.take(rows, axis=0)  # ∂b_s/∂u
         eps2, c_h = s.rel_error**2, s.huber
         lam = 1e-3
         best: tuple[Any, ...] | None = None  # cost, R, gap, u, J, r, w, J not normalised, pred
         it = 0
-        diag = np.arange(4 * k + 3)
         final = False  # the last evaluation needs no Jacobian
         for it in range(1, n_iter + 2):
             final = final or it > n_iter
@@ -398,12 +449,12 @@ class Refiner:
             else:
                 bs, Jb = self._field_grad(R, gap, mods)
             pred = bs.sum(axis=0).ravel() + Rmn @ u  # (126,)
-            mag2 = (pred.reshape(42, 3) ** 2).sum(axis=1)
-            sig = np.sqrt(noise_r + eps2 * mag2[sens])
-            r = (pred[rows] - meas_r) / sig
+            mag2 = (pred * pred).reshape(42, 3).sum(axis=1)
+            sig = np.sqrt(noise_r + eps2 * mag2.take(sens))
+            r = (pred.take(rows) - meas_r) / sig
             a = np.abs(r)
-            big = a > c_h
-            cost = float(np.sum(np.where(big, 2 * c_h * a - c_h * c_h, r * r)))
+            ex = np.maximum(a - c_h, 0.0)  # Huber: r² inside the knee, 2c|r| − c² beyond
+            cost = float(r @ r - ex @ ex)
             if best is not None and cost > best[0]:  # rejected: back to the best, more damping
                 lam *= 4.0
                 cost, R, gap, u, J, r, w, _, _ = best
@@ -415,25 +466,26 @@ class Refiner:
                 break
             else:
                 lam = max(lam / 3.0, 1e-7)
-                w = np.where(big, c_h / np.maximum(a, 1e-12), 1.0)
-                Ja = np.transpose(Jb, (1, 2, 0, 3)).reshape(126, 4 * k)[rows]
-                Jr = np.concatenate([Ja, Ju], axis=1)
+                w = c_h / np.maximum(a, c_h)  # Huber weights: 1 inside the knee, c/|r| beyond
+                Jr = Jr0.copy()  # (n_obs, 4k + 3): per array (ω, gap mm), then u
+                Jr[:, : 4 * k] = np.transpose(Jb, (1, 2, 0, 3)).reshape(126, 4 * k).take(rows, 0)
                 J = Jr / sig[:, None]
                 best = (cost, R, gap, u, J, r, w, Jr, pred)
             JW = J * w[:, None]
             A = J.T @ JW
-            A[diag, diag] *= 1.0 + lam
-            A[diag, diag] += 1e-9
-            try:
-                delta = np.linalg.solve(A, -(JW.T @ r))
-            except np.linalg.LinAlgError:
+            Ad = A.reshape(-1)[:: len(A) + 1]  # the diagonal (a view)
+            Ad *= 1.0 + lam
+            Ad += 1e-9
+            delta = _solve(A, -(JW.T @ r))
+            if delta is None:
                 break
             dx = delta[: 4 * k].reshape(k, 4)
-            np.clip(dx[:, :3], -0.05, 0.05, out=dx[:, :3])  # ≤ 3° per step
-            if np.max(np.abs(dx[:, :2])) < 1e-4 and np.max(np.abs(dx[:, 2])) < 1e-3:
+            _clip(dx[:, :3], 0.05)  # ≤ 3° per step
+            adx = np.abs(dx)
+            if adx[:, :2].max() < 1e-4 and adx[:, 2].max() < 1e-3:
                 final = True  # converged to < 0.006°: one last look at the (tiny) step
             R = np.matmul(best[1], _expm(dx[:, :3]))
-            gap = np.clip(best[2] + dx[:, 3] * 1e-3, 0.0, gmax)
+            gap = np.minimum(np.maximum(best[2] + dx[:, 3] * 1e-3, 0.0), gmax)
             u = best[3] + delta[4 * k :]
         assert best is not None
         cost, R, gap, u, _J, r, _w, Jr, pred = best
@@ -444,8 +496,7 @@ class Refiner:
 
     def _rms_near(self, p: F64, r: F64, sens: NDArray[np.int64], use: B64) -> F64:
         """Per array: RMS of the (capped) normalised residuals ``r`` on its near sensors."""
-        res2 = np.zeros(42)
-        np.add.at(res2, sens, np.minimum(r * r, _CAP * _CAP))
+        res2 = np.bincount(sens, np.minimum(r * r, _CAP * _CAP), 42)
         near = (p @ self.sites.T) > self._cos_near
         out: F64 = np.sqrt((near @ res2) / np.maximum(near @ use.sum(axis=1), 1))
         return out
@@ -464,18 +515,17 @@ class Refiner:
         pred = np.matmul(self.R_m_n, f.sum(axis=0)[..., None]).ravel() + Rmn @ prev.background
         sens = rows // 3
         mag2 = (pred.reshape(42, 3) ** 2).sum(axis=1)
-        noise_r = np.broadcast_to(self._noise, (42, 3)).ravel()[rows]
+        noise_r = self._noise_flat.take(rows)
         sig = np.sqrt(noise_r + s.rel_error**2 * mag2[sens])
         r = (pred[rows] - meas.ravel()[rows]) / sig
         a = np.abs(r)
-        w = np.where(a > s.huber, s.huber / np.maximum(a, 1e-12), 1.0)
+        w = s.huber / np.maximum(a, s.huber)
         J = prev.jac / sig[:, None]
         JW = J * w[:, None]
         A = J.T @ JW
         A[np.diag_indices_from(A)] *= 1.0 + 1e-3
-        try:
-            delta = np.linalg.solve(A, -(JW.T @ r))
-        except np.linalg.LinAlgError:
+        delta = _solve(A, -(JW.T @ r))
+        if delta is None:
             return None
         dx = delta[: 4 * k].reshape(k, 4)
         np.clip(dx[:, :3], -0.05, 0.05, out=dx[:, :3])

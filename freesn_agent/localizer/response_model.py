@@ -46,6 +46,12 @@ from ..errors import ConfigError
 F64 = NDArray[np.float64]
 FORMAT = "freesn-response-v1"
 
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+#: ``[x]×`` = ``x @ _SKEW`` reshaped to 3 × 3: ``[x]×_ij = −ε_ijk x_k``
+_SKEW = -np.transpose(_EPS, (2, 0, 1)).reshape(3, 9)
+
 
 @dataclass
 class ResponseModel:
@@ -96,6 +102,16 @@ class ResponseModel:
         self._dth_coarse = math.radians(self.dtheta_coarse)
         self._inv_dphi = 1.0 / math.radians(self.dphi)
         self._row_offsets = np.array([0, 1, self.n_phi, self.n_phi + 1])
+        # corner offsets by φ index (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1): φ1 wraps at the last column;
+        # index n_phi (φ rounded up to 360°) is column 0 of the same θ row
+        corners = np.tile(self._row_offsets, (self.n_phi + 1, 1))
+        corners[self.n_phi - 1, 1::2] -= self.n_phi
+        corners[self.n_phi] -= self.n_phi
+        self._corners = corners
+        #: 1 / (θ step) per θ row (rad⁻¹)
+        self._inv_dth = np.where(
+            np.arange(self.n_theta - 1) < n1, 1.0 / self._dth_fine, 1.0 / self._dth_coarse
+        )
         self._gap_list = [float(g) for g in self.gap]
         # bilinear weights per corner (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1): w = (a0 + f·a1)
         self._wt0, self._wt1 = np.array([1.0, 1.0, 0.0, 0.0]), np.array([-1.0, -1.0, 1.0, 1.0])
@@ -149,15 +165,16 @@ class ResponseModel:
         """Table cells of directions ``v (..., 3)``: ``z``, θ row, θ and φ fractions and the flat
         indices ``(..., 4)`` of the cell's corners (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1; φ wraps)."""
         z = v[..., 2]
-        ut = np.interp(np.arccos(np.clip(z, -1.0, 1.0)), self._theta_rad, self._theta_idx)
+        ut = np.interp(
+            np.arccos(np.maximum(np.minimum(z, 1.0), -1.0)), self._theta_rad, self._theta_idx
+        )
         it = np.minimum(ut.astype(np.int64), self.n_theta - 2)
         ft = ut - it
         up = np.mod(np.arctan2(v[..., 1], v[..., 0]) * self._inv_dphi, self.n_phi)
-        fl = np.floor(up)
-        ip = fl.astype(np.int64) % self.n_phi
-        fp = up - fl
-        idx4 = (it * self.n_phi + ip)[..., None] + self._row_offsets
-        idx4[..., 1::2] -= np.where(ip == self.n_phi - 1, self.n_phi, 0)[..., None]
+        ip = up.astype(np.int64)  # up ≥ 0: truncation is the floor (up may round to n_phi)
+        fp: F64 = up - ip
+        idx4: NDArray[np.int64] = self._corners.take(ip, axis=0)  # corner offsets, φ wrapped
+        idx4 += (it * self.n_phi + ip)[..., None]
         return z, it, ft, fp, idx4
 
     def slices(self, gaps: tuple[float, ...]) -> NDArray[np.float32]:
@@ -177,7 +194,9 @@ class ResponseModel:
         """Field ``(n, s, 3)`` (T, array frame) at directions ``v (n, s, 3)``, row i at the gap
         ``gaps[k[i]]`` (:meth:`slices`; bilinear in θ, φ as :meth:`lookup`)."""
         _, _, ft, fp, idx4 = self._cells(v)
-        vals = self.slices(gaps)[k[:, None, None], idx4]  # (n, s, 4, 3)
+        sl = self.slices(gaps)  # (gaps, cells, 3)
+        flat = (k[:, None, None] * sl.shape[1] + idx4).ravel()
+        vals = sl.reshape(-1, 3).take(flat, axis=0).reshape(*idx4.shape, 3)  # (n, s, 4, 3)
         w = (self._wt0 + ft[..., None] * self._wt1) * (self._wp0 + fp[..., None] * self._wp1)
         out: F64 = np.matmul(w[..., None, :], vals)[..., 0, :]
         return out
@@ -190,7 +209,9 @@ class ResponseModel:
         z, it, ft, fp, idx4 = self._cells(v)
         gi, wg = self._gap_weights(gap, grad)
         idx = idx4[:, :, None, :] + (gi * (self.n_theta * self.n_phi))[:, None, :, None]
-        vals = self._flat[idx].reshape(n, ns, 4, 12)  # (n, s, gap node, corner × xyz)
+        vals = self._flat.take(idx.ravel(), axis=0).reshape(
+            n, ns, 4, 12
+        )  # (n, s, gap, corner × xyz)
         C = np.matmul(wg[:, None], vals).reshape(n, ns, -1, 4, 3)  # (n, s, 1|2, corner, xyz)
         # bilinear corner weights, corners (θ0 φ0, θ0 φ1, θ1 φ0, θ1 φ1)
         wt = self._wt0 + ft[..., None] * self._wt1  # (n, s, 4)
@@ -214,6 +235,60 @@ class ResponseModel:
         e_p[..., 1] = v[..., 0] / st
         e_p[..., 2] = 0.0
         return B, Bt, Bp, e_t, e_p, Bg
+
+    def field_jacobian(self, v: F64, gap: F64, gap_unit: float = 1.0) -> F64:
+        """Field and Jacobian at once, for Levenberg–Marquardt (:mod:`.refine`): ``(n, s, 3, 5)``
+        at unit directions ``v (n, s, 3)`` (array frame) with one gap per row ``gap (n,)`` (m);
+        row c is component c (array frame, T), the columns are ``∂B/∂ω_x, ∂B/∂ω_y, ∂B/∂ω_z``
+        (rad; the array frame turned by ``R ← R Exp(ω)``, the sensor fixed), ``∂B/∂gap`` (per
+        ``gap_unit`` m) and ``B``.
+
+        The interpolant of :meth:`_eval` (same cells, same weights) written for the fit's inner
+        loop: one gather, one gap product, one corner product, one tangent product.  With
+        ``dB/dv = B_θ e_θᵀ + B_φ' e_φᵀ`` (``B_φ' = ∂B/∂φ / sin θ``) and ``e_θᵀ[v]× = −e_φᵀ``,
+        ``e_φᵀ[v]× = e_θᵀ``:  ``∂B/∂ω = −[B]× + B_φ' e_θᵀ − B_θ e_φᵀ``."""
+        n, ns = v.shape[:2]
+        x, y = v[..., 0], v[..., 1]
+        z, it, ft, fp, idx4 = self._cells(v)
+        gi, wg = self._gap_weights(gap, True)
+        idx = idx4[:, :, None, :] + (gi * (self.n_theta * self.n_phi))[:, None, :, None]
+        # (n, s, gap node, corner × xyz); take: a fancy index on 2-D costs 10× here
+        vals = self._flat.take(idx.ravel(), axis=0).reshape(n, ns, 4, 12)
+        C = np.matmul(wg[:, None], vals).reshape(n, ns, 8, 3)  # (value | d/dgap) × corner
+        # corner weights (n, s, 4 [B, B_θ, B_φ', B_gap], 8 [value corners | d/dgap corners])
+        wt = self._wt0 + ft[..., None] * self._wt1
+        wp = self._wp0 + fp[..., None] * self._wp1
+        st = np.sqrt(np.maximum(1.0 - z * z, 1e-12))
+        inv_st = 1.0 / st
+        W = np.zeros((n, ns, 4, 8))
+        W[..., 0, :4] = W[..., 3, 4:] = wt * wp
+        W[..., 1, :4] = (self._wt1 * self._inv_dth.take(it)[..., None]) * wp
+        W[..., 2, :4] = wt * (self._wp1 * self._inv_dphi) * inv_st[..., None]
+        O = np.matmul(W, C)  # (n, s, 4, 3): rows B, B_θ, B_φ', B_gap
+        # tangent map E (n, s, 4, 5): out[c, k] = Σ_r O[r, c] E[r, k]
+        E = self._tangent_template(n, ns, gap_unit)
+        E[..., 1, 0] = y * inv_st  # −e_φ
+        E[..., 1, 1] = -x * inv_st
+        zs = z * inv_st
+        E[..., 2, 0] = x * zs  # e_θ
+        E[..., 2, 1] = y * zs
+        E[..., 2, 2] = -st
+        out: F64 = np.matmul(np.swapaxes(O, -1, -2), E)
+        out[..., :3] -= (O[..., 0, :] @ _SKEW).reshape(n, ns, 3, 3)  # −[B]×
+        return out
+
+    def _tangent_template(self, n: int, ns: int, gap_unit: float) -> F64:
+        """A fresh ``(n, ns, 4, 5)`` tangent map of :meth:`field_jacobian` with its constant
+        entries set (B → column 4, B_gap → column 3); the templates are cached."""
+        cache: dict[tuple[int, int, float], F64] = self.__dict__.setdefault("_tangent", {})
+        key = (n, ns, gap_unit)
+        if key not in cache:
+            E = np.zeros((n, ns, 4, 5))
+            E[..., 0, 4] = 1.0
+            E[..., 3, 3] = gap_unit
+            cache[key] = E
+        out: F64 = cache[key].copy()
+        return out
 
     def lookup(self, v: F64, gap: F64) -> F64:
         """Field ``(N, 3)`` (T, array frame) at unit directions ``v (N, 3)`` (array frame) and
