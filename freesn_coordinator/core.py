@@ -8,9 +8,17 @@ Every entry point takes ``now`` and data; outgoing messages are queued as
 The core keeps the module registry (liveness by heartbeat timeout), the topology graph 𝔾
 (:class:`~freesn_coordinator.topology.Topology`), runs identification (Tu & Lam,
 "Configuration Identification for a Freeform Modular Self-reconfigurable Robot – FreeSN",
-Fig. 6, :mod:`~freesn_coordinator.identification`), fuses the configuration at a fixed rate
-(Alg. 1 via :func:`~freesn_coordinator.fusion.fuse`, refined by Eq. 20 through
+Fig. 6, :mod:`~freesn_coordinator.identification`), fuses the configuration (Alg. 1 via
+:func:`~freesn_coordinator.fusion.fuse`, refined by Eq. 20 through
 :mod:`~freesn_coordinator.optimise` when 𝔾 has cycles) and answers ``StatusQuery``.
+
+Fusion runs every ``fusion_interval`` s (2 Hz) while the structure stands still and every
+``moving_fusion_interval`` s (the struts' report period, 20 Hz) while it moves — a behaviour
+runs or a strut reports its wheels turning: a fused pose is as old as the last fusion, and at
+2 Hz a moving strut's estimate lags it by 0.25 s on average.  Measured on the first five steps
+of fig18's roll 1 (physics world, seed 2; standing figure 1.24 mm): at 2 Hz 2.39 mm RMS against
+the truth now, 1.31 mm against the truth at the fusion's time; at 20 Hz while moving 1.58 mm.
+A fusion of the 11-module demos costs ≈3.5 ms CPU.
 
 Nothing is configured in advance: modules announce themselves, nodes report tracks, and the
 identities come from the magnetic frames the nodes decode or from the pose search.
@@ -98,6 +106,7 @@ class CoordinatorCore:
         me: pm.ModuleId | None = None,
         heartbeat_timeout: float = 1.5,
         fusion_interval: float = 0.5,
+        moving_fusion_interval: float = 0.05,
         identifier: Identifier | None = None,
         optimise: bool = True,
         status: SnapshotServer | None = None,
@@ -112,11 +121,23 @@ class CoordinatorCore:
         self.topology = Topology()
         self.identifier = identifier or Identifier()
         self.fusion_interval = fusion_interval
+        #: the fusion interval while the structure moves (s; see :meth:`fusion_period`)
+        self.moving_fusion_interval = min(moving_fusion_interval, fusion_interval)
+        #: a strut whose reported wheel speed exceeds this (rad/s) is moving
+        self.moving_wheel_speed = 0.05
+        #: the moving interval grows with the configuration (s per module): Eq. 20 on a
+        #: 1,000-node truss costs ≈62 ms CPU (``python -m bench fusion``), ≈0.06 ms per
+        #: module, so fusing while moving takes about a tenth of a core at most (the 11-module
+        #: demos: ≈3.5 ms a fusion, 20 Hz); a cost model, not a clock, so a run on the
+        #: virtual clock schedules the same fusions every time
+        self.moving_fusion_s_per_module = 6e-4
         self.use_optimiser = optimise
         self.nodes: dict[int, NodeView] = {}
         self.struts: dict[int, StrutView] = {}
         self.edges: dict[tuple[int, Side], EdgeInfo] = {}
         self.estimate: Any = None
+        #: when :attr:`estimate` was fused (s; its age is ``now - fused_at``)
+        self.fused_at: float | None = None
         #: node -> (root, position, q_Hr_N) from the last fusion that contained it
         self.last_node_pose: dict[int, tuple[Any, np.ndarray, np.ndarray]] = {}
         self.fusion_errors = 0
@@ -595,6 +616,7 @@ class CoordinatorCore:
         if self.identifier.due(now):
             self.outbox.extend(self.identifier.round(now, self._unidentified_struts()))
         since = now - self._last_fusion
+        period = self.fusion_period() if since >= self.moving_fusion_interval else math.inf
         # behind its socket while 𝔾 is still being learnt (edges added since the last fusion)
         # or many struts' reports have not arrived (a restart, a starved process; a fusion of
         # a fragmented 𝔾 costs ~10x a whole one): those reports come first, fusion waits (at
@@ -603,16 +625,39 @@ class CoordinatorCore:
         waiting = lag > self.fusion_interval and (
             learning or len(self.unfit) > 0.1 * len(self.struts)
         )
-        if since >= self.fusion_interval and not (waiting and since < 10 * self.fusion_interval):
+        if since >= period and not (waiting and since < 10 * self.fusion_interval):
             # keep the phase (late ticks of an overloaded loop still fuse at the configured
             # rate on average); after a gap of two intervals or more, restart it at now
-            late = since >= 2.0 * self.fusion_interval
-            self._last_fusion = now if late else self._last_fusion + self.fusion_interval
+            late = since >= 2.0 * period
+            self._last_fusion = now if late else self._last_fusion + period
             self._edges_at_fusion = len(self.edges)
             self.fuse(now)
         self.behave.tick(now, self.topology, self.registry.is_alive)
         self.outbox.extend(self.behave.drain())
         self._log_behaviour(now)
+
+    def moving(self) -> bool:
+        """Whether the structure moves: a behaviour runs, or a strut's last report has a wheel
+        turning faster than :attr:`moving_wheel_speed` (the Eq. 7 drive of node–strut
+        rotation)."""
+        if self.behave.running:
+            return True
+        lim = self.moving_wheel_speed
+        for sv in self.struts.values():
+            rep = sv.report
+            if rep is not None and max(abs(w) for w in rep.wheel_speed) > lim:
+                return True
+        return False
+
+    def fusion_period(self) -> float:
+        """The fusion interval now (s): :attr:`moving_fusion_interval` while the structure
+        :meth:`moving` (longer for a large configuration: :attr:`moving_fusion_s_per_module`,
+        never longer than standing), else :attr:`fusion_interval`.  A fused pose is as old as
+        the last fusion, and the error of a moving strut grows with that age."""
+        if not self.moving():
+            return self.fusion_interval
+        size = (len(self.nodes) + len(self.struts)) * self.moving_fusion_s_per_module
+        return min(self.fusion_interval, max(self.moving_fusion_interval, size))
 
     def _log_behaviour(self, now: float) -> None:
         """One event per behaviour step and outcome (the daemon logs events)."""
@@ -709,6 +754,7 @@ class CoordinatorCore:
             if res is None:
                 return
         self.estimate = res
+        self.fused_at = now
         self.fusion_runs += 1
         for n, pos in res.node_position.items():
             self.last_node_pose[n] = (

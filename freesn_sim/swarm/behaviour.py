@@ -15,10 +15,18 @@ took to identify each (from the swarm's :class:`~freesn_sim.swarm.motions.Change
 structure's centre-of-mass travel (m, W; Table I masses), and the fused poses' errors against
 the truth while it runs (sampled every ``pose_every_s``; see :meth:`BehaviourDriver.pose_summary`)
 next to the figure at the start, when the structure stood identified and still.
+
+Which truth: the world's *now*, when the sample is taken — what a controller or an operator
+using the fused poses at that moment gets wrong.  An estimate is as old as the last fusion
+(each sample records that age), so the coordinator fuses at the struts' report rate while a
+behaviour runs (:meth:`~freesn_coordinator.core.CoordinatorCore.fusion_period`); judging it
+against the truth at its own time instead would hide that lag.  The summary splits the errors
+by behaviour step and by module, to tell a lagging estimate from one strut's drifting one.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,7 +36,24 @@ from protocol import messages as pm
 from . import metrics
 from .operator import Operator
 
-__all__ = ["BehaviourDriver", "centre_of_mass"]
+__all__ = ["BehaviourDriver", "PoseSample", "centre_of_mass"]
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """The fused poses' errors against the truth at one moment of a behaviour."""
+
+    t: float  #: s since the swarm started
+    position_rms_mm: float  #: RMS over the modules compared
+    orientation_rms_deg: float
+    step: int | None  #: the behaviour step running (0-based), None before the run
+    age_s: float | None  #: how long ago the estimate compared was fused (s)
+    #: module (``"n<id>"`` / ``"s<id>"``) -> (position error mm, orientation error deg)
+    modules: dict[str, tuple[float, float]] = field(default_factory=dict)
+
+
+def _rms(x: Any) -> float:
+    return round(float(np.sqrt(np.mean(np.square(x)))), 3)
 
 
 def centre_of_mass(world: Any) -> list[float]:
@@ -59,8 +84,8 @@ class BehaviourDriver:
         self.phase = "NOT STARTED"
         self.detail = ""
         self.pose_every_s = 0.5
-        #: (t, position RMS mm, orientation RMS deg) of the fused poses while running
-        self.pose_samples: list[tuple[float, float, float]] = []
+        #: the fused poses' errors while running, every :attr:`pose_every_s` s
+        self.pose_samples: list[PoseSample] = []
         self.pose_start: tuple[float | None, float | None] = (None, None)
         self._next_pose = 0.0
 
@@ -126,9 +151,7 @@ class BehaviourDriver:
         self.phase, self.detail = run.phase.name, run.detail
         if now >= self._next_pose:
             self._next_pose = now + self.pose_every_s
-            prms, arms, _n = self._pose_errors()
-            if prms is not None and arms is not None:
-                self.pose_samples.append((now - self.swarm.t_start, prms, arms))
+            self._sample(now, run.sequencer.step)
         if run.phase is pm.BehaviourPhase.RUNNING:
             return True
         self._end(now)
@@ -137,25 +160,87 @@ class BehaviourDriver:
     def _pose_errors(self) -> tuple[float | None, float | None, int]:
         return metrics.pose_errors(self.swarm.world, self.swarm.coordinator.core.estimate)
 
+    def _sample(self, now: float, step: int | None) -> None:
+        core = self.swarm.coordinator.core
+        errs = metrics.module_pose_errors(self.swarm.world, core.estimate)
+        if not errs:
+            return
+        e = np.array(list(errs.values()))  # (modules, 2): m, rad
+        fused_at = getattr(core, "fused_at", None)
+        self.pose_samples.append(
+            PoseSample(
+                t=now - self.swarm.t_start,
+                position_rms_mm=float(np.sqrt(np.mean(e[:, 0] ** 2))) * 1e3,
+                orientation_rms_deg=float(np.degrees(np.sqrt(np.mean(e[:, 1] ** 2)))),
+                step=step,
+                age_s=None if fused_at is None else now - fused_at,
+                modules={k: (1e3 * p, float(np.degrees(a))) for k, (p, a) in errs.items()},
+            )
+        )
+
+    def _step_kinds(self, step: int) -> list[str]:
+        run = self.swarm.coordinator.core.behave.run
+        if run is None or run.behaviour.name != self.name:
+            return []
+        steps = run.behaviour.steps()
+        return sorted({t.kind for t in steps[step]}) if 0 <= step < len(steps) else []
+
     def pose_summary(self) -> dict[str, Any]:
         """The fused poses while the behaviour ran: samples, RMS over the samples of the
-        per-sample position (mm) / orientation (deg) RMS, the median and the worst sample, and
-        the figures at the start (identified, standing still)."""
-        if not self.pose_samples:
+        per-sample position (mm) / orientation (deg) RMS, the median and the worst sample, the
+        figures at the start (identified, standing still) and the ratio to it, the estimates'
+        age (s), and the same RMS by behaviour step (with the step's task kinds) and by module
+        (worst position first)."""
+        samples = self.pose_samples
+        if not samples:
             return {"samples": 0}
-        pos = np.array([p for _t, p, _a in self.pose_samples])
-        ang = np.array([a for _t, _p, a in self.pose_samples])
+        pos = np.array([x.position_rms_mm for x in samples])
+        ang = np.array([x.orientation_rms_deg for x in samples])
+        ages = np.array([x.age_s for x in samples if x.age_s is not None])
+        by_step = []
+        for k in sorted({x.step for x in samples if x.step is not None}):
+            p = [x.position_rms_mm for x in samples if x.step == k]
+            a = [x.orientation_rms_deg for x in samples if x.step == k]
+            by_step.append({
+                "step": k,
+                "kinds": self._step_kinds(k),
+                "samples": len(p),
+                "position_rms_mm": _rms(p),
+                "orientation_rms_deg": _rms(a),
+            })  # fmt: skip
+        per: dict[str, list[tuple[float, float]]] = {}
+        for x in samples:
+            for m, pa in x.modules.items():
+                per.setdefault(m, []).append(pa)
+        modules = {
+            m: {
+                "position_rms_mm": _rms([p for p, _a in v]),
+                "position_max_mm": round(max(p for p, _a in v), 3),
+                "orientation_rms_deg": _rms([a for _p, a in v]),
+            }
+            for m, v in sorted(
+                per.items(), key=lambda kv: -float(np.mean([p**2 for p, _ in kv[1]]))
+            )
+        }
+        prms = _rms(pos)
+        start = self.pose_start[0]
         return {
             "samples": len(pos),
             "every_s": self.pose_every_s,
-            "position_rms_mm": round(float(np.sqrt(np.mean(pos**2))), 3),
+            "against": "truth at the sample time",
+            "position_rms_mm": prms,
             "position_median_mm": round(float(np.median(pos)), 3),
             "position_max_mm": round(float(pos.max()), 3),
-            "orientation_rms_deg": round(float(np.sqrt(np.mean(ang**2))), 3),
+            "orientation_rms_deg": _rms(ang),
             "orientation_median_deg": round(float(np.median(ang)), 3),
             "orientation_max_deg": round(float(ang.max()), 3),
-            "start_position_rms_mm": self.pose_start[0],
+            "start_position_rms_mm": start,
             "start_orientation_rms_deg": self.pose_start[1],
+            "position_rms_over_start": round(prms / start, 3) if start else None,
+            "estimate_age_mean_s": round(float(ages.mean()), 4) if ages.size else None,
+            "estimate_age_max_s": round(float(ages.max()), 4) if ages.size else None,
+            "by_step": by_step,
+            "modules": modules,
         }
 
     def _end(self, now: float) -> None:

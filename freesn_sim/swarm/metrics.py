@@ -31,41 +31,47 @@ def identified_map(world: Any, core: Any) -> Topology:
     return out
 
 
-def pose_errors(world: Any, est: Any) -> tuple[float | None, float | None, int]:
-    """RMS position (mm) and orientation (deg) error of the fused poses ``est`` against the
-    truth, after aligning the root frames (H_r: position of the root node, yaw of H_r), and the
-    number of poses compared."""
+def module_pose_errors(world: Any, est: Any) -> dict[str, tuple[float, float]]:
+    """Per module (``"n<id>"`` node, ``"s<id>"`` strut) the position (m) and orientation (rad)
+    error of the fused poses ``est`` against the truth of ``world`` now, after aligning the
+    root frames (truth expressed in H_r: position of the root node, yaw of H_r)."""
     from freesn_agent import quat
 
+    out: dict[str, tuple[float, float]] = {}
     if est is None or not est.node_position:
-        return None, None, 0
+        return out
     w = world
-    pos_err, ang_err = [], []
     for root in est.roots:
         # truth expressed in H_r of the root node
-        q_w_h = w.q_w_h(root)
+        q_h_w = quat.conj(w.q_w_h(root))
         p0 = w.node_position(root)
-
-        def to_h(p: F64, q_w_h: F64 = q_w_h, p0: F64 = p0) -> F64:
-            return quat.rotate(quat.conj(q_w_h), p - p0)
-
         for n, p in est.node_position.items():
             if est.node_root.get(n) != root or n not in w.node_ids:
                 continue
-            pos_err.append(np.linalg.norm(np.asarray(p) - to_h(w.node_position(n))))
-            q_true = quat.mul(quat.conj(q_w_h), w.q_w_n(n))
-            ang_err.append(float(quat.geodesic_angle(q_true, est.node_orientation[n])))
+            dp = np.asarray(p) - quat.rotate(q_h_w, w.node_position(n) - p0)
+            q_true = quat.mul(q_h_w, w.q_w_n(n))
+            da = quat.geodesic_angle(q_true, est.node_orientation[n])
+            out[f"n{n}"] = (float(np.linalg.norm(dp)), float(da))
         for s, p in est.strut_position.items():
             if est.strut_root.get(s) != root or s not in w.strut_ids:
                 continue
-            pos_err.append(np.linalg.norm(np.asarray(p) - to_h(w.strut_position(s))))
-            q_true = quat.mul(quat.conj(q_w_h), w.q_w_s(s))
-            ang_err.append(float(quat.geodesic_angle(q_true, est.strut_orientation[s])))
-    if not pos_err:
+            dp = np.asarray(p) - quat.rotate(q_h_w, w.strut_position(s) - p0)
+            q_true = quat.mul(q_h_w, w.q_w_s(s))
+            da = quat.geodesic_angle(q_true, est.strut_orientation[s])
+            out[f"s{s}"] = (float(np.linalg.norm(dp)), float(da))
+    return out
+
+
+def pose_errors(world: Any, est: Any) -> tuple[float | None, float | None, int]:
+    """RMS position (mm) and orientation (deg) error of the fused poses ``est`` against the
+    truth (:func:`module_pose_errors`), and the number of poses compared."""
+    errs = module_pose_errors(world, est)
+    if not errs:
         return None, None, 0
-    prms = float(np.sqrt(np.mean(np.square(pos_err)))) * 1e3
-    arms = float(np.degrees(np.sqrt(np.mean(np.square(ang_err)))))
-    return prms, arms, len(pos_err)
+    e = np.array(list(errs.values()))  # (modules, 2): m, rad
+    prms = float(np.sqrt(np.mean(np.square(e[:, 0])))) * 1e3
+    arms = float(np.degrees(np.sqrt(np.mean(np.square(e[:, 1])))))
+    return prms, arms, len(errs)
 
 
 def datagram_counts(stats: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
