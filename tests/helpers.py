@@ -6,6 +6,21 @@ from typing import Any
 
 import numpy as np
 
+#: a behaviour file's ``[configuration]``: the tetrahedron a-b-c-apex with a free strut on the apex
+#: (as ``tetra-roll-step`` and the fig18 scenario)
+TETRA_APEX: dict[str, Any] = {
+    "nodes": ["a", "b", "c", "apex"],
+    "struts": [
+        {"name": "ab", "lower": "a", "upper": "b"},
+        {"name": "bc", "lower": "b", "upper": "c"},
+        {"name": "ca", "lower": "c", "upper": "a"},
+        {"name": "a_up", "lower": "a", "upper": "apex"},
+        {"name": "b_up", "lower": "b", "upper": "apex"},
+        {"name": "c_up", "lower": "c", "upper": "apex"},
+        {"name": "top", "lower": "apex"},
+    ],
+}
+
 
 def random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` uniformly distributed unit vectors ``(n, 3)``."""

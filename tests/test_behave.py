@@ -18,6 +18,7 @@ from freesn_coordinator.topology import Topology
 from protocol import messages as pm
 from protocol.codec import snapshot_chunks
 from protocol.status import SnapshotCollector
+from tests.helpers import TETRA_APEX
 
 L, U = Side.LOWER, Side.UPPER
 CLIENT = pm.ModuleId.client(7)
@@ -40,18 +41,7 @@ def tetra(apex_strut: bool = True) -> Topology:
 #: a test behaviour on the same configuration: vehicle + magnet, a wait, a drive, a detach
 TEST_DOC: dict[str, Any] = {
     "behaviour": {"name": "test-steps", "step_timeout_s": 30.0},
-    "configuration": {
-        "nodes": ["a", "b", "c", "apex"],
-        "struts": [
-            {"name": "ab", "lower": "a", "upper": "b"},
-            {"name": "bc", "lower": "b", "upper": "c"},
-            {"name": "ca", "lower": "c", "upper": "a"},
-            {"name": "a_up", "lower": "a", "upper": "apex"},
-            {"name": "b_up", "lower": "b", "upper": "apex"},
-            {"name": "c_up", "lower": "c", "upper": "apex"},
-            {"name": "top", "lower": "apex"},
-        ],
-    },
+    "configuration": TETRA_APEX,
     "task": [
         {"kind": "vehicle", "strut": "top", "side": "lower", "target": [0.3, 0.0, 0.954]},
         {"kind": "magnet", "strut": "bc", "side": "upper", "height_m": 0.002},

@@ -19,7 +19,7 @@ from freesn_coordinator.behave_cli import fetch_behaviours, send_behave
 from freesn_coordinator.library import parse_behaviour
 from freesn_sim.swarm import Swarm, SwarmOptions, run_on_loop
 from protocol import messages as pm
-from tests.helpers import TruthLocalizer
+from tests.helpers import TETRA_APEX, TruthLocalizer
 
 pytestmark = pytest.mark.slow  # fake swarm on loopback: an integration run
 
@@ -31,18 +31,7 @@ P = pm.BehaviourPhase
 #: (the step timed out), so the vehicle path is covered by tests/test_behave.py only.
 DOC: dict[str, Any] = {
     "behaviour": {"name": "test-tilt", "step_timeout_s": 20.0},
-    "configuration": {
-        "nodes": ["a", "b", "c", "apex"],
-        "struts": [
-            {"name": "ab", "lower": "a", "upper": "b"},
-            {"name": "bc", "lower": "b", "upper": "c"},
-            {"name": "ca", "lower": "c", "upper": "a"},
-            {"name": "a_up", "lower": "a", "upper": "apex"},
-            {"name": "b_up", "lower": "b", "upper": "apex"},
-            {"name": "c_up", "lower": "c", "upper": "apex"},
-            {"name": "top", "lower": "apex"},
-        ],
-    },
+    "configuration": TETRA_APEX,
     "task": [
         {
             "kind": "drive",

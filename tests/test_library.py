@@ -17,6 +17,7 @@ from freesn_coordinator.library import (
     toward,
 )
 from freesn_coordinator.topology import Topology
+from tests.helpers import TETRA_APEX
 
 L, U = Side.LOWER, Side.UPPER
 
@@ -208,18 +209,7 @@ def _rolling_tetra(front: list[str] | None) -> dict[str, Any]:
         head["front"] = front
     return {
         "behaviour": head,
-        "configuration": {
-            "nodes": ["a", "b", "c", "apex"],
-            "struts": [
-                {"name": "ab", "lower": "a", "upper": "b"},
-                {"name": "bc", "lower": "b", "upper": "c"},
-                {"name": "ca", "lower": "c", "upper": "a"},
-                {"name": "a_up", "lower": "a", "upper": "apex"},
-                {"name": "b_up", "lower": "b", "upper": "apex"},
-                {"name": "c_up", "lower": "c", "upper": "apex"},
-                {"name": "top", "lower": "apex"},
-            ],
-        },
+        "configuration": TETRA_APEX,
         "task": [{"kind": "wait", "seconds": 1.0}],
     }
 

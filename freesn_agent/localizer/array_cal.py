@@ -68,7 +68,7 @@ from ..frames import tangent_basis, vehicle_matrix
 from ..grid import grid
 from ..spec import SPEC
 from .refine import RefineSettings
-from .response_model import ResponseModel
+from .response_model import ResponseModel, grid_args, read_table_file
 
 F64 = NDArray[np.float64]
 B64 = NDArray[np.bool_]
@@ -145,23 +145,13 @@ class TiltSet:
 
     @classmethod
     def load(cls, path: str | Path) -> TiltSet:
-        p = Path(path)
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                vals = np.asarray(z["values"], dtype=np.float32)
-                gap = np.asarray(z["gap_m"], dtype=np.float64)
-                meta = json.loads(str(z["meta"]))
-        except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{p}: not a tilt set file: {exc}") from None
-        if meta.get("format") != FORMAT or len(vals) != 5:
-            raise ConfigError(f"{p}: format {meta.get('format')!r} is not {FORMAT!r}")
-        g = (
-            float(meta["theta_split_deg"]),
-            float(meta["dtheta_fine_deg"]),
-            float(meta["dtheta_coarse_deg"]),
-            float(meta["dphi_deg"]),
-        )
-        ms = [ResponseModel(v, gap, *g, False) for v in vals]
+        vals, gap, meta, _ = read_table_file(path, "tilt set", FORMAT)
+        if len(vals) != 5:
+            raise ConfigError(f"{path}: {len(vals)} tables, a tilt set has 5")
+        grid = grid_args(meta, path)  # saved unfolded ("fold": False)
+        ms = [ResponseModel(v, gap, *grid) for v in vals]
+        if "delta_rad" not in meta:
+            raise ConfigError(f"{path}: meta: missing 'delta_rad'")
         return cls(ms[0], ms[1:], float(meta["delta_rad"]))
 
 

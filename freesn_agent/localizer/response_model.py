@@ -34,6 +34,7 @@ from __future__ import annotations
 import bisect
 import json
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -357,36 +358,56 @@ class ResponseModel:
     @classmethod
     def load(cls, path: str | Path) -> ResponseModel:
         """Read a response file; one ConfigError naming the file if it is missing or bad."""
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(
-                f"response model {p} not found (export one: python -m "
-                "freesn_lab.localizer.response_file)"
-            )
+        values, gap, meta, _ = read_table_file(
+            path, "response model", FORMAT, "python -m freesn_lab.localizer.response_file"
+        )
+        grid = grid_args(meta, path)
         try:
-            with np.load(p, allow_pickle=False) as z:
-                values = np.asarray(z["values"], dtype=np.float32)
-                gap = np.asarray(z["gap_m"], dtype=np.float64)
-                meta = json.loads(str(z["meta"]))
-        except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{p}: not a response model file: {exc}") from None
-        if meta.get("format") != FORMAT:
-            raise ConfigError(f"{p}: format {meta.get('format')!r} is not {FORMAT!r}")
-        try:
-            return cls(
-                values,
-                gap,
-                float(meta["theta_split_deg"]),
-                float(meta["dtheta_fine_deg"]),
-                float(meta["dtheta_coarse_deg"]),
-                float(meta["dphi_deg"]),
-                bool(meta["fold"]),
-                meta,
-            )
-        except KeyError as exc:
-            raise ConfigError(f"{p}: meta: missing {exc}") from None
+            return cls(values, gap, *grid, meta)
         except ConfigError as exc:
-            raise ConfigError(f"{p}: {exc}") from None
+            raise ConfigError(f"{path}: {exc}") from None
+
+
+def read_table_file(
+    path: str | Path,
+    what: str,
+    fmt: str,
+    export: str | None = None,
+    extra: Sequence[str] = (),
+) -> tuple[NDArray[np.float32], F64, dict[str, Any], dict[str, NDArray[Any]]]:
+    """``(values, gap_m, meta, {key: array for key in extra})`` of an ``.npz`` table file
+    (a response model, or a set of them: the shell's κ set, an array's tilt set) whose
+    ``meta["format"]`` is ``fmt``; one ConfigError naming the file and what it should be
+    (``what``; ``export``: the command that writes one, named when the file is missing)."""
+    p = Path(path)
+    if export is not None and not p.is_file():
+        raise ConfigError(f"{what} {p} not found (export one: {export})")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            values = np.asarray(z["values"], dtype=np.float32)
+            gap = np.asarray(z["gap_m"], dtype=np.float64)
+            meta = json.loads(str(z["meta"]))
+            more = {k: np.asarray(z[k]) for k in extra}
+    except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{p}: not a {what} file: {exc}") from None
+    if meta.get("format") != fmt:
+        raise ConfigError(f"{p}: format {meta.get('format')!r} is not {fmt!r}")
+    return values, gap, meta, more
+
+
+def grid_args(meta: dict[str, Any], path: str | Path) -> tuple[float, float, float, float, bool]:
+    """``(theta_split, dtheta_fine, dtheta_coarse, dphi, fold)`` of a table file's ``meta``
+    (:meth:`ResponseModel.grid_meta`); ConfigError naming the file and a missing key."""
+    try:
+        return (
+            float(meta["theta_split_deg"]),
+            float(meta["dtheta_fine_deg"]),
+            float(meta["dtheta_coarse_deg"]),
+            float(meta["dphi_deg"]),
+            bool(meta["fold"]),
+        )
+    except KeyError as exc:
+        raise ConfigError(f"{path}: meta: missing {exc}") from None
 
 
 def unfold_table(quadrant: NDArray[np.floating], dphi: float) -> NDArray[np.float32]:

@@ -56,7 +56,7 @@ from scipy.optimize import minimize_scalar
 
 from ..errors import ConfigError
 from .refine import Refiner, RefineSettings
-from .response_model import ResponseModel
+from .response_model import ResponseModel, grid_args, read_table_file
 
 F64 = NDArray[np.float64]
 B64 = NDArray[np.bool_]
@@ -119,39 +119,20 @@ class KappaSet:
 
     @classmethod
     def load(cls, path: str | Path) -> KappaSet:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(
-                f"kappa set {p} not found (export one: python -m freesn_lab.localizer.selfcal "
-                "kappa-set)"
-            )
-        try:
-            with np.load(p, allow_pickle=False) as z:
-                vals = np.asarray(z["values"], dtype=np.float32)
-                gap = np.asarray(z["gap_m"], dtype=np.float64)
-                scales = np.asarray(z["scales"], dtype=np.float64)
-                meta = json.loads(str(z["meta"]))
-        except (OSError, ValueError, KeyError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{p}: not a kappa set file: {exc}") from None
-        if meta.get("format") != FORMAT:
-            raise ConfigError(f"{p}: format {meta.get('format')!r} is not {FORMAT!r}")
+        vals, gap, meta, more = read_table_file(
+            path,
+            "kappa set",
+            FORMAT,
+            "python -m freesn_lab.localizer.selfcal kappa-set",
+            ("scales",),
+        )
+        scales = np.asarray(more["scales"], dtype=np.float64)
         nominal_meta = dict(meta.get("nominal_meta", {}))
-        try:
-            models = [
-                ResponseModel(
-                    v,
-                    gap,
-                    float(meta["theta_split_deg"]),
-                    float(meta["dtheta_fine_deg"]),
-                    float(meta["dtheta_coarse_deg"]),
-                    float(meta["dphi_deg"]),
-                    bool(meta["fold"]),
-                    {**nominal_meta, "kappa_scale": float(s)},
-                )
-                for v, s in zip(vals, scales, strict=True)
-            ]
-        except KeyError as exc:
-            raise ConfigError(f"{p}: meta: missing {exc}") from None
+        grid = grid_args(meta, path)
+        models = [
+            ResponseModel(v, gap, *grid, {**nominal_meta, "kappa_scale": float(s)})
+            for v, s in zip(vals, scales, strict=True)
+        ]
         return cls(scales, models)
 
 
