@@ -7,7 +7,8 @@ Config (TOML)::
     key_file = "credential:swarm.key"     # systemd LoadCredential=, or a path (freesn keygen)
     epoch_file = "/var/lib/freesn/coordinator.epoch"
     heartbeat_timeout_s = 1.5     # a module silent this long is down
-    fusion_interval_s = 0.5       # Alg. 1 / Eq. 20 rate
+    fusion_interval_s = 0.5       # Alg. 1 / Eq. 20 period while the structure stands still
+    moving_fusion_interval_s = 0.05  # ... while it moves (a behaviour, wheels turning)
     broadcast_interval_s = 1.0    # identification broadcast repeat (Fig. 6)
     tolerance_deg = 12.0          # tilt tolerance a strut uses to answer a broadcast
 
@@ -48,6 +49,7 @@ DEFAULTS: dict[str, Any] = {
     "epoch_file": None,
     "heartbeat_timeout_s": 1.5,
     "fusion_interval_s": 0.5,
+    "moving_fusion_interval_s": 0.05,
     "broadcast_interval_s": 1.0,
     "tolerance_deg": 12.0,
 }
@@ -68,8 +70,20 @@ def load(path: str) -> dict[str, Any]:
         "epoch_file": v.optional_string(t.get("epoch_file"), "coordinator.epoch_file"),
         "transport": parse_transport(doc, str(path)),
     }
-    for k in ("heartbeat_timeout_s", "fusion_interval_s", "broadcast_interval_s", "tolerance_deg"):
+    for k in (
+        "heartbeat_timeout_s",
+        "fusion_interval_s",
+        "moving_fusion_interval_s",
+        "broadcast_interval_s",
+        "tolerance_deg",
+    ):
         out[k] = v.number(t.get(k, DEFAULTS[k]), f"coordinator.{k}", 0.0, open_lo=True)
+    if out["moving_fusion_interval_s"] > out["fusion_interval_s"]:
+        raise ConfigError(
+            f"{path}: coordinator.moving_fusion_interval_s ({out['moving_fusion_interval_s']} s) "
+            f"is longer than fusion_interval_s ({out['fusion_interval_s']} s): a moving structure "
+            "is fused at least as often as a standing one"
+        )
     return out
 
 
@@ -118,6 +132,7 @@ def run(args: argparse.Namespace) -> int:
     core = CoordinatorCore(
         heartbeat_timeout=c["heartbeat_timeout_s"],
         fusion_interval=c["fusion_interval_s"],
+        moving_fusion_interval=c["moving_fusion_interval_s"],
         identifier=Identifier(
             broadcast_interval=c["broadcast_interval_s"],
             tolerance_rad=math.radians(c["tolerance_deg"]),
