@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP_RUN := $(VENV)/.stamp-run
 STAMP_ALL := $(VENV)/.stamp-all
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test test-demos lint bench clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -26,6 +26,11 @@ demo: $(STAMP_RUN)
 
 test: $(STAMP_ALL)
 	$(BIN)/python -m pytest
+
+# The whole demonstrations through the real swarm (fig18's four rolls: ~6 min on one core);
+# marked `demo`, deselected by `make test` (pyproject.toml addopts) for CI's time budget.
+test-demos: $(STAMP_ALL)
+	$(BIN)/python -m pytest -m demo
 
 lint: $(STAMP_ALL)
 	$(BIN)/ruff check .

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from freesn_agent.localizer.features import features
+from freesn_agent.localizer.fit_kernel import vehicle_rows
 from freesn_agent.localizer.model import Localizer
 from freesn_agent.localizer.options import DEFAULT_RESPONSE
 from freesn_agent.localizer.postprocess import decode
@@ -167,14 +168,15 @@ def run() -> dict[str, Any]:
     for f, a, d in zip(one, alive1, det1, strict=True):
         if len(d) == 0:
             continue
-        fin = np.isfinite(f[0])
-        meas = np.where(fin, f[0], 0.0)
-        use = fin & a[:, None] & (np.abs(meas) < s_.clip)
+        meas, use = refiner._usable(f[0], a)
         p0 = d.p_n / np.linalg.norm(d.p_n, axis=1, keepdims=True)
         prep.append((meas, use, p0, [model] * len(p0)))
     starts = [refiner._start(*q) for q in prep]
     n_iter = [s_.max_iter + s_.iter_per_array * (len(q[2]) - 1) for q in prep]
-    lm_args = [(*q[:3], h, g, q[3], n) for q, (h, g), n in zip(prep, starts, n_iter, strict=True)]
+    lm_args = [
+        (q[0], q[1], vehicle_rows(q[2], h), g, q[3], n)
+        for q, (h, g), n in zip(prep, starts, n_iter, strict=True)
+    ]
     out["cold_split"] = {
         **{k: round(1e3 * float(v.mean()), 4) for k, v in parts.items()},
         "refinement_start_grid": round(1e3 * float(_cpu(refiner._start, prep).mean()), 4),

@@ -7,6 +7,13 @@ commands within Table I's limits redrawn every 0.5 s on every vehicle (the struc
 slips), and the free-standing ``tetrahedron``.  Also reported: the MuJoCo share of the CPU time,
 the largest connector-joint violation, the tetrahedron's drift over the run.  Target:
 ``realtime_factor`` ≥ 10 for fig9.  Skipped (``{"skipped": reason}``) without ``mujoco``.
+
+``fig18_swarm`` (issue 16's per-module cost, on the physics world): the fig18 rolling behaviour
+through the real swarm — identification from scratch, then ``FREESN_BENCH_PHYSICS_SWARM_S``
+(default 60; 0 skips it) simulated seconds of roll 1 — with the CPU-s per module per simulated
+second and each part's share (physics world and MuJoCo, the magnetometer / IMU / encoder
+simulation, the nodes' localizer, the struts' filters, the coordinator's tick and fusion, the
+swarm's metrics, the rest).  Set ``OPENBLAS_NUM_THREADS=1`` (``make bench`` does).
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import numpy as np
 
 DT = 0.02
 SECONDS = float(os.environ.get("FREESN_BENCH_PHYSICS_SECONDS", "60"))
+SWARM_BEHAVIOUR_S = float(os.environ.get("FREESN_BENCH_PHYSICS_SWARM_S", "60"))
 
 
 def _run(name: str, seconds: float, drive: bool, seed: int = 1) -> dict[str, Any]:
@@ -75,6 +83,104 @@ class _Shim:
         return getattr(self._mod, name)
 
 
+#: the fake swarm's parts, timed inclusive of what they call: ``(name, module, class, method)``.
+#: Disjoint except ``mujoco`` (inside ``physics_world``), ``node_field`` (inside
+#: ``magnetometer_sim``) and ``coordinator_fusion`` (inside ``coordinator_tick``).
+SWARM_PARTS = (
+    ("physics_world", "freesn_sim.physics.world", "PhysicsWorld", "step"),
+    ("magnetometer_sim", "freesn_sim.swarm.port", "SwarmWorldPort", "node_magnetometers"),
+    ("node_field", "freesn_sim.swarm.fields", "FieldTables", "field_n"),
+    ("imu_sim", "freesn_sim.swarm.port", "SwarmWorldPort", "node_imu"),
+    ("imu_sim", "freesn_sim.swarm.port", "SwarmWorldPort", "strut_imu"),
+    ("encoder_sim", "freesn_sim.swarm.port", "SwarmWorldPort", "strut_encoders"),
+    ("node_localizer", "freesn_agent.node", "NodeCore", "on_magnetometers"),
+    ("node_imu_filter", "freesn_agent.node", "NodeCore", "on_imu"),
+    ("strut_core_sense", "freesn_agent.strut", "StrutCore", "on_imu"),
+    ("strut_core_sense", "freesn_agent.strut", "StrutCore", "on_encoders"),
+    ("coordinator_tick", "freesn_coordinator.core", "CoordinatorCore", "tick"),
+    ("coordinator_fusion", "freesn_coordinator.core", "CoordinatorCore", "fuse"),
+    ("coordinator_messages", "freesn_coordinator.core", "CoordinatorCore", "on_message"),
+    ("swarm_metrics", "freesn_sim.swarm.motions", "ChangeLog", "poll"),
+    ("swarm_metrics", "freesn_sim.swarm.behaviour", "BehaviourDriver", "poll"),
+)
+_NESTED = {"mujoco", "node_field", "coordinator_fusion"}
+
+
+def _timed_method(cls: Any, method: str, acc: dict[str, float], name: str) -> Any:
+    """Replace ``cls.method`` by a wrapper adding its process CPU time to ``acc[name]``;
+    returns the original (to restore)."""
+    orig = cls.__dict__[method]
+
+    def wrapper(*a: Any, **k: Any) -> Any:
+        t = time.process_time()
+        try:
+            return orig(*a, **k)
+        finally:
+            acc[name] = acc.get(name, 0.0) + time.process_time() - t
+
+    setattr(cls, method, wrapper)
+    return orig
+
+
+def swarm_cost(behaviour_s: float, seed: int = 0) -> dict[str, Any]:
+    """The fig18 rolling behaviour through the real swarm on the physics world (``freesn swarm
+    --world physics --scenario fig18 --behaviour rolling --calibrate-imu``), stopped
+    ``behaviour_s`` simulated seconds after ``Behave`` was sent: process CPU seconds per module
+    per simulated second, and each part's share of the run's CPU time (:data:`SWARM_PARTS`;
+    ``other`` is the rest: protocol, asyncio, the agents' and coordinator's loops)."""
+    import importlib
+
+    import mujoco
+
+    from freesn_sim.swarm import SwarmOptions, run_on_loop
+    from freesn_sim.swarm.launcher import Swarm
+
+    acc: dict[str, float] = {}
+    restore = []
+    for name, mod, cls_name, method in SWARM_PARTS:
+        cls = getattr(importlib.import_module(mod), cls_name)
+        restore.append((cls, method, _timed_method(cls, method, acc, name)))
+
+    def mj_step(*a: Any, **k: Any) -> None:
+        t = time.process_time()
+        mujoco.mj_step(*a, **k)
+        acc["mujoco"] = acc.get("mujoco", 0.0) + time.process_time() - t
+
+    class _SwarmMjTimed(Swarm):
+        async def setup(self) -> None:
+            self.world._mj = _Shim(mujoco, mj_step)
+            await super().setup()
+
+    opts = SwarmOptions(
+        scenario="fig18",
+        seed=seed,
+        world="physics",
+        behaviour="rolling",
+        calibrate_imu=True,
+        behaviour_budget=behaviour_s,
+    )
+    try:
+        res = run_on_loop(_SwarmMjTimed(opts).run())
+    finally:
+        for cls, method, orig in restore:
+            setattr(cls, method, orig)
+    cpu, sim, n = float(res["run_cpu_s"]), float(res["sim_time_s"]), int(res["modules"])
+    top = sum(v for k, v in acc.items() if k not in _NESTED)
+    share = {k: round(v / cpu, 3) for k, v in sorted(acc.items(), key=lambda kv: -kv[1])}
+    share["other"] = round(1.0 - top / cpu, 3)
+    b = res.get("behaviour", {})
+    return {
+        "modules": n,
+        "sim_s": sim,
+        "run_cpu_s": cpu,
+        "cpu_per_module_per_sim_s": round(cpu / (n * sim), 4),
+        "cpu_share": share,
+        "behaviour_phase": b.get("phase"),
+        "behaviour_steps_done": sum(1 for s in b.get("steps", []) if s["duration_s"] is not None),
+        "max_violation_mm": round(1e3 * float(res["world"]["max_violation_m"]), 4),
+    }
+
+
 def run() -> dict[str, Any]:
     if importlib.util.find_spec("mujoco") is None:
         return {"skipped": "mujoco not installed (the 'physics' extra)"}
@@ -87,4 +193,6 @@ def run() -> dict[str, Any]:
     factor = out["fig9_standing"]["realtime_factor"]
     out["target_realtime_factor"] = 10.0
     out["meets_target"] = bool(factor >= 10.0)
+    if SWARM_BEHAVIOUR_S > 0:
+        out["fig18_swarm"] = swarm_cost(SWARM_BEHAVIOUR_S)
     return out

@@ -14,6 +14,9 @@ in process CPU time (the machine is shared), each with the path it replaced in t
   same while every lower vehicle drives (no reuse possible: a cost floor, not a gain);
 * ``snapshot``: serving both workers their truth, one batched world read per layout against
   module-by-module reads;
+* ``world_server``: :meth:`~freesn_sim.swarm.worldserver.WorldServer.step` as the parent runs
+  it (world, due fields on the 20 Hz read schedule, snapshots) at rest and with magnets
+  swinging, with the world's at-rest step and the truth tokens on and off;
 * ``mpu6050``: one chip read with its normals drawn 64 reads at a time against one draw per read;
 * ``world_process_cores``: the sum at the swarm's rates (world and snapshots at 50 Hz, every
   node's field at 20 Hz) while identifying and at rest — the world's share of the cores, without
@@ -169,6 +172,69 @@ def snapshot_cost(w: Any, n: int = 300) -> dict[str, Any]:
     }
 
 
+def _serve(w: Any, srv: Any, steps: int, swing: float, seed: int = 0) -> float:
+    """CPU s per step of :meth:`WorldServer.step` (world, due fields, snapshots) with every node
+    reading at 20 Hz (phases spread) and, every 0.5 s (a bit), each connected magnet given a
+    new bit with probability ``swing`` (0: the world at rest)."""
+    import numpy as np
+
+    from freesn_sim.swarm.worldserver import OP_MAG_READ, OP_MAGNET
+
+    rng = np.random.default_rng(seed)
+    conn, nodes = _connected(w), list(w.node_ids)
+    period = 1.0 / READ_HZ
+    cpu = 0.0
+    for k in range(steps):
+        now = k * WORLD_DT
+        rows: list[list[float]] = []
+        if k % 25 == 0:
+            for s, side in conn:
+                if rng.random() < swing:
+                    h = 0.6e-3 + 0.35e-3 * float(rng.integers(2))
+                    rows.append([OP_MAGNET, s, int(side), h, 0.0])
+        for i, n in enumerate(nodes):
+            ph = (i * 0.0123) % period
+            t_read = np.floor((now - ph) / period) * period + ph
+            if t_read > now - WORLD_DT:
+                rows.append([OP_MAG_READ, n, 0.0, float(t_read), 0.0])
+        t0 = time.process_time()
+        if rows:
+            srv.apply(np.asarray(rows, dtype=np.float64).reshape(-1))
+        for snap in srv.step(now):
+            snap.tobytes()
+        cpu += time.process_time() - t0
+    return cpu / steps
+
+
+def world_server_cost(steps: int = 600) -> dict[str, Any]:
+    """The parent's world share per step at 110 modules (:meth:`WorldServer.step` with the read
+    schedule of 40 nodes at 20 Hz), at rest and with magnets swinging, with the at-rest step
+    and the truth tokens (world step, copies' reads, field memo) against both off."""
+    from freesn_sim.swarm.workers import assign
+    from freesn_sim.swarm.worldserver import WorldServer
+
+    out: dict[str, Any] = {}
+    for fast in (False, True):
+        for swing in (0.0, 0.3, 1.0):
+            w = _world()
+            if not fast:
+                for one in w.worlds:
+                    one._at_rest = lambda t: False  # the full step always
+                    one.truth_token = None  # no token: the copies' reads and the memo check
+            srv = WorldServer(w, _fields(w, True), assign(list(w.node_ids), list(w.strut_ids), 2),
+                              WORLD_DT, 1.0 / READ_HZ)  # fmt: skip
+            _serve(w, srv, 50, swing)  # warm-up: tables, caches
+            ms = _serve(w, srv, steps, swing) * 1e3
+            key = f"{'on' if fast else 'off'}_swing{swing:g}_ms_per_step"
+            out[key] = round(ms, 3)
+            out[key.replace("ms_per_step", "cpu_s_per_sim_s")] = round(ms / 1e3 / WORLD_DT, 3)
+    out["note"] = (
+        "swing p: each connected magnet gets a new bit every 0.5 s with probability p (0: at "
+        "rest, every node's field a memo hit); CPU per simulated second = ms per step / 20 ms"
+    )
+    return out
+
+
 def mpu_cost(n: int = 20000) -> dict[str, Any]:
     import numpy as np
 
@@ -302,6 +368,11 @@ def node_frames() -> dict[str, Any]:
 def run() -> dict[str, Any]:
     if os.environ.get("FREESN_BENCH_SCALE_ONLY") == "node_frames":
         return {"node_frames": node_frames(), "load_average_1min": round(os.getloadavg()[0], 2)}
+    if os.environ.get("FREESN_BENCH_SCALE_ONLY") == "world_server":
+        return {
+            "world_server": world_server_cost(),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+        }
     w = _world()
     ws = world_step(w)
     swing = field_cost(w, rolling=False)
@@ -318,6 +389,7 @@ def run() -> dict[str, Any]:
         "field_swing": swing,
         "field_rolling": roll,
         "snapshot": snap,
+        "world_server": world_server_cost(),
         "mpu6050": mpu_cost(),
         "node_frames": node_frames(),
         "world_process_cores": {

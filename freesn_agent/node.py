@@ -49,6 +49,13 @@ F64 = NDArray[np.float64]
 Out = tuple[pm.ModuleId, pm.Message]
 
 
+def _norm(v: F64) -> float:
+    """Euclidean norm of a vector ``(3,)``: what ``np.linalg.norm`` computes for it
+    (``sqrt(v·v)``, the same bits), without its ~3 µs of dispatch (four calls per track and
+    frame)."""
+    return math.sqrt(float(v.dot(v)))
+
+
 @dataclass
 class TrackState:
     track_id: int
@@ -176,7 +183,7 @@ class NodeCore:
             elif ev.kind == "appear":
                 self.tracks[ev.track_id] = self._reappear(now, ev.track_id, ev.p_n, ev.score)
         live = {t.track_id: t for t in self.tracker.tracks}
-        mags = np.linalg.norm(readings, axis=1)
+        mags = np.sqrt(np.add.reduce(readings * readings, axis=1))  # |B| (42,), as linalg.norm
         self.field_history.push(now, mags, ~dead)
         for tid, ts in list(self.tracks.items()):
             tr = live.get(tid)
@@ -224,7 +231,7 @@ class NodeCore:
         dec = ts.decoder
         assert dec is not None
         hist = self.field_history
-        p = ts.p_n / (float(np.linalg.norm(ts.p_n)) or 1.0)
+        p = ts.p_n / (_norm(ts.p_n) or 1.0)
         k, ts.challenger = choose_sensor(now, self.sites @ p, hist.ok, ts.sensor, ts.challenger)
         prev = hist.previous_time()
         behind = dec.last_time is None or (prev is not None and dec.last_time < prev)
@@ -252,7 +259,7 @@ class NodeCore:
             site = self.sites[src]
 
             def angle(o: TrackState) -> float:
-                c = float(site @ o.p_n) / (float(np.linalg.norm(o.p_n)) or 1.0)
+                c = float(site @ o.p_n) / (_norm(o.p_n) or 1.0)
                 return math.acos(max(-1.0, min(1.0, c)))
 
             mine = angle(ts)
@@ -317,7 +324,7 @@ class NodeCore:
     def report(self, now: float) -> pm.NodeReport:
         tracks = []
         for ts in sorted(self.tracks.values(), key=lambda t: -t.score)[: pm.MAX_TRACKS]:
-            p = ts.p_n / np.linalg.norm(ts.p_n)
+            p = ts.p_n / _norm(ts.p_n)
             tracks.append(
                 pm.Track(
                     ts.track_id,

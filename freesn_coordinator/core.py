@@ -223,6 +223,7 @@ class CoordinatorCore:
             self.outbox.extend((pm.ModuleId.strut(s), stop) for s in self._unidentified_struts())
         self._log(now, f"strut {sid} {side.name} -> node {node} track {track} ({source.name})")
         self._send_attach(now, sid, side)
+        self.identifier.stopped(sid, side)
         self.outbox.append(
             (pm.ModuleId.strut(sid), pm.BitStreamStop(0, side, pm.StopReason.IDENTIFIED))
         )
@@ -304,6 +305,7 @@ class CoordinatorCore:
         elif isinstance(msg, pm.BitStreamStart) and src.kind == pm.ModuleKind.STRUT:
             got = self.answers.setdefault((src.num, msg.side), {})
             got[msg.request_id] = now
+            self.identifier.answered(now, src.num, msg)
             if len(got) > 64:
                 for rid in sorted(got, key=got.__getitem__)[:-64]:
                     del got[rid]
@@ -614,7 +616,9 @@ class CoordinatorCore:
                         with contextlib.suppress(TopologyError):
                             self.topology.disconnect(m.num, side)
         if self.identifier.due(now):
-            self.outbox.extend(self.identifier.round(now, self._unidentified_struts()))
+            flag = pm.StrutFlags.ENCODING  # struts answering requests (Identifier.answered)
+            enc = {s for s, v in self.struts.items() if v.report and v.report.flags & flag}
+            self.outbox.extend(self.identifier.round(now, self._unidentified_struts(), enc))
         since = now - self._last_fusion
         period = self.fusion_period() if since >= self.moving_fusion_interval else math.inf
         # behind its socket while 𝔾 is still being learnt (edges added since the last fusion)

@@ -15,6 +15,14 @@ For every track a node reports without an identity:
    open tracks × alive struts.  Struts whose tilt fits answer by sending their bit frame, which
    the node decodes and reports (``IdSource.DECODED``).
 
+   A strut answers every request whose tilt fits with one ``BitStreamStart`` each, in every round
+   it is sent, while one bit frame serves them all: so a strut is **not asked again** about a
+   request it already answered while that answer's frames are still being sent (its reports say
+   ``ENCODING`` and the announced ``repeats`` frames have not ended, :meth:`Identifier.answered`);
+   it is asked again one ``broadcast_interval`` before they end, so that a side whose frames ran
+   out restarts as soon as it did before.  At fig9 × 10 the struts' answers were 70 % of every
+   datagram of the swarm (54 per module per second).
+
 Sans-IO: :meth:`Identifier.open` records an open track from the latest report,
 :meth:`Identifier.round` returns the messages of a round when one is due.
 """
@@ -22,6 +30,7 @@ Sans-IO: :meth:`Identifier.open` records an open track from the latest report,
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +52,34 @@ class Pending:
     sent: int = 0
 
 
+@dataclass
+class Answering:
+    """One strut side's current run of its bit frame, from its ``BitStreamStart`` answers:
+    when it started, when its announced frames end (``inf``: until stopped) and the requests it
+    answered during it."""
+
+    start: float
+    end: float
+    requests: set[int] = field(default_factory=set)
+
+
+def _rotate_unit(
+    q: tuple[float, float, float, float], v: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """``R(q) v`` normalised, in scalar floats: ``v + 2w(u×v) + 2u×(u×v)`` as
+    :func:`freesn_agent.quat.rotate` (``u`` the vector part of ``q = [w, x, y, z]``).  Called for
+    every open track of every node report (20 Hz each): numpy's ``cross`` on 3-vectors costs
+    ~70 µs a call, this ~1 µs."""
+    w, x, y, z = (float(c) for c in q)
+    a, b, c = (float(c) for c in v)
+    tx, ty, tz = 2.0 * (y * c - z * b), 2.0 * (z * a - x * c), 2.0 * (x * b - y * a)
+    ox = a + w * tx + (y * tz - z * ty)
+    oy = b + w * ty + (z * tx - x * tz)
+    oz = c + w * tz + (x * ty - y * tx)
+    n = math.sqrt(ox * ox + oy * oy + oz * oz)
+    return (ox / n, oy / n, oz / n)
+
+
 def _chunks(items: list[Pending], n: int) -> list[list[Pending]]:
     return [items[i : i + n] for i in range(0, len(items), n)]
 
@@ -55,6 +92,9 @@ class Identifier:
     search_angle: float = math.radians(15.0)
     bit_rate: float = 2.0
     frame_bits: int = DEFAULT_FORMAT.n_bits
+    #: idle bits after each frame (the encoder's format): a run of ``repeats`` frames lasts
+    #: ``repeats * (n_bits + gap_bits) / bit_rate`` s
+    gap_bits: int = DEFAULT_FORMAT.gap_bits
     pending: dict[tuple[int, int], Pending] = field(default_factory=dict)
     #: request id -> (node, track, last sent): what a strut's BitStreamStart answers
     sent: dict[int, tuple[int, int, float]] = field(default_factory=dict)
@@ -64,6 +104,11 @@ class Identifier:
     broadcasts: int = 0
     rounds: int = 0
     datagrams: int = 0
+    #: (strut, side) -> the run of its bit frame that answers requests now
+    answering: dict[tuple[int, Side], Answering] = field(default_factory=dict)
+    #: requests left out of a strut's round because it was answering them (one per strut and
+    #: track per round)
+    not_reasked: int = 0
     _last_round: float = -math.inf
 
     def forget_node(self, node: int) -> None:
@@ -74,6 +119,33 @@ class Identifier:
         """The node whose track request ``request_id`` was about (None: never sent)."""
         got = self.sent.get(request_id)
         return None if got is None else got[0]
+
+    def answered(self, now: float, strut: int, msg: pm.BitStreamStart) -> None:
+        """Strut ``strut`` announced (``BitStreamStart``) that ``msg.side`` encodes in answer to
+        ``msg.request_id``.  The first answer after a run ended starts a new run, lasting the
+        announced ``repeats`` frames (0: until stopped)."""
+        key = (strut, msg.side)
+        a = self.answering.get(key)
+        if a is None or now >= a.end:
+            period = (msg.n_bits + self.gap_bits) / msg.bit_rate_hz
+            end = now + msg.repeats * period if msg.repeats else math.inf
+            a = self.answering[key] = Answering(now, end)
+        a.requests.add(msg.request_id)
+
+    def stopped(self, strut: int, side: Side | None = None) -> None:
+        """``side`` of ``strut`` (None: both) no longer encodes (identified, stopped)."""
+        for sd in Side if side is None else (side,):
+            self.answering.pop((strut, sd), None)
+
+    def _answering(self, now: float, strut: int) -> set[int]:
+        """The requests ``strut`` is answering at ``now``: those of its sides' runs that end more
+        than one ``broadcast_interval`` from now."""
+        out: set[int] = set()
+        for sd in Side:
+            a = self.answering.get((strut, sd))
+            if a is not None and now < a.end - self.broadcast_interval:
+                out |= a.requests
+        return out
 
     def resolved(self, node: int, track_id: int) -> Pending | None:
         return self.pending.pop((node, track_id), None)
@@ -117,9 +189,7 @@ class Identifier:
         if p is None:
             p = self.pending[key] = Pending(self._next_id, node, track_id, now)
             self._next_id += 1
-        z = quat.rotate(np.asarray(q_h_n), np.asarray(p_n))
-        z = z / np.linalg.norm(z)
-        p.z_est_h = (float(z[0]), float(z[1]), float(z[2]))
+        p.z_est_h = _rotate_unit(q_h_n, p_n)
         return p
 
     def due(self, now: float) -> bool:
@@ -144,9 +214,13 @@ class Identifier:
             ),
         )
 
-    def round(self, now: float, struts: list[int]) -> list[tuple[pm.ModuleId, pm.Message]]:
+    def round(
+        self, now: float, struts: list[int], encoding: Collection[int] = ()
+    ) -> list[tuple[pm.ModuleId, pm.Message]]:
         """If due: one round of requests covering every open track, to each strut of ``struts``
-        (alive, with a side not yet identified) and to each node with open tracks (its own)."""
+        (alive, with a side not yet identified) and to each node with open tracks (its own).
+        A strut of ``encoding`` (its last report says ``ENCODING``) is not sent the requests it
+        is still answering (:meth:`answered`); a strut not encoding has no run any more."""
         if not self.due(now):
             return []
         self._last_round = now
@@ -154,9 +228,20 @@ class Identifier:
         tracks = sorted(self.pending.values(), key=lambda p: (p.node, p.track_id))
         per = 1 + pm.MAX_MORE
         out: list[tuple[pm.ModuleId, pm.Message]] = []
-        for part in _chunks(tracks, per):
-            req = self._request(part)
-            out += [(pm.ModuleId.strut(s), req) for s in struts]
+        shared = [self._request(part) for part in _chunks(tracks, per)]
+        asks: list[tuple[pm.ModuleId, list[pm.IdentifyRequest]]] = []
+        for s in struts:
+            busy = self._answering(now, s) if s in encoding else set()
+            if s not in encoding:
+                self.stopped(s)
+            if not busy:
+                asks.append((pm.ModuleId.strut(s), shared))
+                continue
+            mine = [p for p in tracks if p.request_id not in busy]
+            self.not_reasked += len(tracks) - len(mine)
+            asks.append((pm.ModuleId.strut(s), [self._request(c) for c in _chunks(mine, per)]))
+        for i in range(len(shared)):  # chunk by chunk, every strut (the order of one request)
+            out += [(dst, reqs[i]) for dst, reqs in asks if i < len(reqs)]
         for node in sorted({p.node for p in tracks}):
             mine = [p for p in tracks if p.node == node]
             out += [(pm.ModuleId.node(node), self._request(part)) for part in _chunks(mine, per)]

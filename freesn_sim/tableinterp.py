@@ -170,15 +170,22 @@ class GapNodeCache:
     (as without the cache), and only remembered: an array that rolls gets a new pose every step
     and would never reuse its values.  Its values are kept once the same pose comes back at
     another gap (a magnet moved).  So a state evaluated twice in a row reads the same numbers,
-    and the two paths differ by the float32 rounding of the direct sums (≤ 1e-8 T).
+    and the two paths differ by the float32 rounding of the direct sums (≤ 1e-8 T).  The
+    direct sums of the last read of each pose are kept with the gap they were read at: an array
+    read again at the same pose and gap (it stands still while a neighbour on its node swings)
+    gets those numbers back — the same inputs, the same values — instead of the sums again
+    (``repeats`` counts them).
     """
 
     def __init__(self, max_keys: int = 2048) -> None:
         self.max_keys = max_keys
         self._d: dict[bytes, dict[int, F64]] = {}
         self._seen: dict[bytes, bytes] = {}  # pose key -> gap nodes and weights it was read at
+        #: pose key -> (gap nodes and weights, the direct sums (P, C) read there)
+        self._last: dict[bytes, tuple[bytes, F64]] = {}
         self.hits = 0
         self.misses = 0
+        self.repeats = 0
 
     def lookup(
         self,
@@ -197,9 +204,12 @@ class GapNodeCache:
         regrouped, with every missing ``A_q[g]`` computed in one call."""
         nq, kg = gi.shape
         npt = v.shape[1]
-        d, seen = self._d, self._seen
+        d, seen, last = self._d, self._seen, self._last
         direct: list[int] = []  # first sighting (or the same gap again): the plain sums
+        sigs: list[bytes] = []  # their gap nodes and weights
         new: list[int] = []  # the pose came back at another gap: every gap node at once
+        out: F64 = np.empty((nq, npt, flat.shape[1]))
+        skip: set[int] = set()
         for q in range(nq):
             key = keys[q]
             if key in d:
@@ -207,58 +217,66 @@ class GapNodeCache:
             sig = gi[q].tobytes() + gw[q].tobytes()
             if seen.get(key, sig) == sig:
                 seen[key] = sig
-                direct.append(q)
+                prev = last.get(key)
+                if prev is not None and prev[0] == sig:  # read here before: its sums
+                    out[q] = prev[1]
+                    skip.add(q)
+                    self.repeats += 1
+                else:
+                    direct.append(q)
+                    sigs.append(sig)
             else:
                 del seen[key]
+                last.pop(key, None)
                 new.append(q)
-        out: F64 = np.empty((nq, npt, flat.shape[1]))
         if direct:
             qd = np.asarray(direct, dtype=np.int64)
             rep = np.repeat(qd, npt)
             out[qd] = interpolate(
                 flat, base[rep], tg, v[qd].reshape(-1, 3), gi[rep], gw[rep], cubic_angles
             ).reshape(len(qd), npt, -1)
-        skip = set(direct)
+            for q, sig in zip(direct, sigs, strict=True):
+                last[keys[q]] = (sig, out[q].copy())
+        skip.update(direct)
         cached = [q for q in range(nq) if q not in skip]  # rows of vals
-        self._trim()
         if not cached:
+            self._trim()
             return out
-        at = {q: i for i, q in enumerate(cached)}
-        vals = np.empty((len(cached), kg, npt, flat.shape[1]))
+        gil = gi.tolist()
         if new:
             qn = np.asarray(new, dtype=np.int64)
             got = angular_at_gap_nodes(flat, base, tg, v, qn, gi[qn], cubic_angles)
-            vals[[at[q] for q in new]] = got
-            for q, a in zip(new, got, strict=True):
-                d[keys[q]] = dict(zip(gi[q].tolist(), a, strict=True))
+            for q, a in zip(new, got, strict=True):  # merged: a pose may come twice
+                d.setdefault(keys[q], {}).update(zip(gil[q], a, strict=True))
             self.misses += len(new) * kg
-        miss: list[tuple[int, int, int]] = []  # (item, slot, gap node): a gap node not yet held
         skip.update(new)
+        miss: list[tuple[int, int]] = []  # (item, gap node): a gap node not yet held
         for q in cached:
             if q in skip:
                 continue
             ent = d[keys[q]]
-            for k, j in enumerate(gi[q].tolist()):
-                a = ent.get(j)
-                if a is None:
-                    miss.append((q, k, j))
-                else:
-                    vals[at[q], k] = a
-                    self.hits += 1
+            for j in gil[q]:
+                if j not in ent:
+                    miss.append((q, j))
+        self.hits += (len(cached) - len(new)) * kg - len(miss)
         if miss:
             qs = np.array([m[0] for m in miss], dtype=np.int64)
-            js = np.array([[m[2]] for m in miss], dtype=np.int64)
+            js = np.array([[m[1]] for m in miss], dtype=np.int64)
             got = angular_at_gap_nodes(flat, base, tg, v, qs, js, cubic_angles)[:, 0]
-            for (q, k, j), a in zip(miss, got, strict=True):
+            for (q, j), a in zip(miss, got, strict=True):
                 d[keys[q]][j] = a
-                vals[at[q], k] = a
             self.misses += len(miss)
+        # every gap node of every cached item is held now: one stack, in (item, slot) order
+        vals = np.stack([d[keys[q]][j] for q in cached for j in gil[q]]).reshape(
+            len(cached), kg, npt, flat.shape[1]
+        )
         out[cached] = np.einsum("qg,qgpc->qpc", gw[cached], vals)
+        self._trim()  # after the reads: no entry this call uses is dropped under it
         return out
 
     def _trim(self) -> None:
         """Past ``max_keys`` poses, drop the oldest half (dicts keep insertion order)."""
-        for table in (self._d, self._seen):
+        for table in (self._d, self._seen, self._last):
             if len(table) > self.max_keys:
                 for old in list(table)[: len(table) // 2]:
                     del table[old]

@@ -144,11 +144,26 @@ def encode_signed(
     msg: Message, src: int, dst: int, epoch: int, counter: int, key: SwarmKey
 ) -> bytes:
     """:func:`encode` with packed ids and one key, positionally (the link's send path)."""
+    return sign_payload(msg.TYPE, signable_payload(msg), src, dst, epoch, counter, key)
+
+
+def signable_payload(msg: Message) -> bytes:
+    """The payload of ``msg`` (:func:`encode_payload`), refused with
+    :class:`~protocol.errors.MessageTooLarge` when it cannot fit a datagram."""
     payload: bytes = _packer.pack(msg.to_wire())
     if len(payload) > MAX_PAYLOAD:
         raise _too_large(msg, len(payload) + OVERHEAD, len(payload))
+    return payload
+
+
+def sign_payload(
+    mtype: int, payload: bytes, src: int, dst: int, epoch: int, counter: int, key: SwarmKey
+) -> bytes:
+    """One signed datagram around a :func:`signable_payload` of a message of type ``mtype``:
+    the same bytes as :func:`encode_signed` (a link sending one message to several receivers
+    packs it once; each copy has its own header and tag)."""
     head = (
-        HEADER.pack(MAGIC, VERSION, msg.TYPE, key.key_id, FLAG_SIGNED, src, dst, epoch, counter)
+        HEADER.pack(MAGIC, VERSION, mtype, key.key_id, FLAG_SIGNED, src, dst, epoch, counter)
         + payload
     )
     out: bytes = head + key.tag(head)

@@ -42,7 +42,7 @@ import heapq
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import replace
 
-from .codec import decode_payload, encode_signed, parse_frame
+from .codec import decode_payload, parse_frame, sign_payload, signable_payload
 from .errors import Malformed, Misaddressed, ProtocolError, StaleEpoch
 from .linkstate import (
     Addr,
@@ -143,6 +143,8 @@ class Link:
         self._counter = 0
         self._next_cid = 1
         self._outbox: list[tuple[bytes, Addr]] = []
+        self._packed_msg: Message | None = None  # the last message packed, and its payload
+        self._packed_payload = b""
         self._peers: dict[ModuleId, Peer] = {}
         self._pending: dict[tuple[ModuleId, int], _Pending] = {}
         self._unarmed: list[_Pending] = []  # queued commands whose clock starts at the flush
@@ -173,8 +175,20 @@ class Link:
     # ------------------------------------------------------------------ sending
 
     def _emit(self, msg: Message, addr: Addr, dst: ModuleId) -> None:
-        data = encode_signed(
-            msg, self._me_packed, dst.packed, self.epoch, self._counter, self._send_key
+        # a message sent to several receivers in a row (a node's report to the coordinator and
+        # its struts, a heartbeat or an identification request to many) is packed once: messages
+        # are immutable, and the cache holds the message, so ``is`` cannot see a recycled id
+        if msg is not self._packed_msg:
+            self._packed_payload = signable_payload(msg)
+            self._packed_msg = msg
+        data = sign_payload(
+            msg.TYPE,
+            self._packed_payload,
+            self._me_packed,
+            dst.packed,
+            self.epoch,
+            self._counter,
+            self._send_key,
         )
         self._counter += 1
         self._outbox.append((data, addr))
@@ -258,8 +272,11 @@ class Link:
         st = self.stats
         st.sent += len(out)
         n = 0
+        by_type = st.sent_by_type
         for d, _ in out:
             n += len(d)
+            k = d[3] << 4 | d[8] >> 4  # type byte, destination kind (SPEC.md section 2)
+            by_type[k] = by_type.get(k, 0) + 1
         st.sent_bytes += n
         return out
 

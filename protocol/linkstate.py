@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import DROP_REASONS
-from .messages import Command, CommandAck, Health, Message, ModuleId
+from .messages import MESSAGE_TYPES, Command, CommandAck, Health, Message, ModuleId, ModuleKind
 from .signing import REPLAY_WINDOW, ReplayWindow
 
 __all__ = [
@@ -156,6 +156,10 @@ class LinkStats:
 
     sent: int = 0
     sent_bytes: int = 0
+    #: datagrams sent by message type and destination kind, keyed ``type << 4 | kind`` (the
+    #: header's type byte and the high nibble of ``dst``); :meth:`as_dict` names them
+    #: ``"NodeReport>STRUT"``
+    sent_by_type: dict[int, int] = field(default_factory=dict)
     received: int = 0
     received_bytes: int = 0
     delivered: int = 0
@@ -180,7 +184,19 @@ class LinkStats:
         d: dict[str, Any] = {k: getattr(self, k) for k in self.__dataclass_fields__}
         d["dropped"] = dict(self.dropped)
         d["dropped_total"] = self.dropped_total
+        d["sent_by_type"] = {type_key_name(k): n for k, n in sorted(self.sent_by_type.items())}
         return d
+
+
+def type_key_name(key: int) -> str:
+    """``"NodeReport>STRUT"`` for a :attr:`LinkStats.sent_by_type` key ``type << 4 | kind``."""
+    cls = MESSAGE_TYPES.get(key >> 4)
+    name = cls.__name__ if cls is not None else f"0x{key >> 4:02x}"
+    try:
+        kind = ModuleKind(key & 0xF).name
+    except ValueError:
+        kind = str(key & 0xF)
+    return f"{name}>{kind}"
 
 
 # --------------------------------------------------------------------------- state

@@ -23,7 +23,6 @@ pm.ModuleId, pm.Fault, pm.NodeReport``.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from typing import ClassVar
 
 from .behave_messages import Behave, BehaviourState
@@ -356,14 +355,47 @@ class IdentifyRequest(Message):
 
     def split(self) -> list[IdentifyRequest]:
         """One single-track request per open track (the first is this one without ``more``):
-        what a revision-1.0 receiver would have been sent one by one."""
-        first = self if not self.more else replace(self, more=())
-        return [first] + [
-            replace(
-                first, request_id=i.request_id, node=i.node, track_id=i.track_id, z_est_h=i.z_est_h
-            )
-            for i in self.more
-        ]
+        what a revision-1.0 receiver would have been sent one by one.  Equal to
+        ``dataclasses.replace(first, request_id=..., ...)`` per item, but built by copying the
+        slots: every value comes from this validated request or its validated items, of the
+        same field kinds, so the constructor's checks (~7 µs a copy, 33 per datagram) are not
+        repeated."""
+        if not self.more:
+            return [self]
+        out = [_track_copy(self, self.request_id, self.node, self.track_id, self.z_est_h)]
+        for i in self.more:
+            out.append(_track_copy(self, i.request_id, i.node, i.track_id, i.z_est_h))
+        return out
+
+
+#: IdentifyRequest's slots (field order) and the four an IdentifyItem replaces
+_IR_SLOTS = tuple(IdentifyRequest.__dict__[f.name] for f in IdentifyRequest.WIRE_FIELDS)
+_IR_TRACK = frozenset({"request_id", "node", "track_id", "z_est_h", "more"})
+_IR_SHARED = tuple(
+    d
+    for f, d in zip(IdentifyRequest.WIRE_FIELDS, _IR_SLOTS, strict=True)
+    if f.name not in _IR_TRACK
+)
+_ir_request_id, _ir_node, _ir_track_id, _ir_z_est_h, _ir_more = (
+    IdentifyRequest.__dict__[k].__set__
+    for k in ("request_id", "node", "track_id", "z_est_h", "more")
+)
+
+
+def _track_copy(
+    req: IdentifyRequest, request_id: int, node: ModuleId, track_id: int, z_est_h: Vec3
+) -> IdentifyRequest:
+    """``req`` for one track, without ``more``; the values must be validated ones (see
+    :meth:`IdentifyRequest.split`)."""
+    out: IdentifyRequest = object.__new__(IdentifyRequest)
+    for d in _IR_SHARED:
+        d.__set__(out, d.__get__(req))
+    _ir_request_id(out, request_id)
+    _ir_node(out, node)
+    _ir_track_id(out, track_id)
+    _ir_z_est_h(out, z_est_h)
+    _ir_more(out, ())
+    return out
 
 
 @message

@@ -6,6 +6,14 @@ from typing import Any
 
 import numpy as np
 
+from freesn_sim.response import TableGrid
+
+#: a coarse response-table grid (1°/4° in θ, 3° in φ, two gap segments): tables in seconds,
+#: for tests of data generation and training, not of accuracy
+FAST_TABLE_GRID = TableGrid(
+    dtheta_fine=1.0, dtheta_coarse=4.0, dphi=3.0, gap_segments=((0.004, 0.001), (0.011, 0.0035))
+)
+
 #: a behaviour file's ``[configuration]``: the tetrahedron a-b-c-apex with a free strut on the apex
 #: (as ``tetra-roll-step`` and the fig18 scenario)
 TETRA_APEX: dict[str, Any] = {
@@ -25,7 +33,8 @@ TETRA_APEX: dict[str, Any] = {
 def random_unit(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` uniformly distributed unit vectors ``(n, 3)``."""
     v = rng.standard_normal((n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
+    out: np.ndarray = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return out
 
 
 class TruthLocalizer:

@@ -9,11 +9,15 @@ Eq. 12 correction) the apex strut's estimate stays far off and step 5 times out.
 
 What runs: the first five steps of roll 1 of the shipped file (open the rear strut from the
 apex, lean it back, lower the front arm in three ganged hinge steps until the apex lands), as a
-behaviour of its own.  A whole roll is eleven steps, ≈ 175 s simulated, about 2.5× this run's
-wall time — over the suite's budget for one test — and the four rolls (≈ 640 s simulated) run
-from the command line (``freesn swarm --world physics --scenario fig18 --behaviour rolling
---calibrate-imu --json``).  The hinge tasks carry ``tip_max_deg``: the nodes the hinge struts
-sit on must not tilt while the front comes down (checked here from the truth too).
+behaviour of its own: ≈ 88 s simulated, ≈ 48 s CPU.  A whole roll is eleven steps, ≈ 175 s
+simulated, and the four rolls run from the command line (``freesn swarm --world physics
+--scenario fig18 --behaviour rolling --calibrate-imu --json``): seed 0, 2026-12-15, all 44
+steps done, the eight changes identified within 0.1 s, 0 wrong / 0 phantom / 0 missing, centre
+of mass 0.347 m forward (√3·a = 0.341 m), violation ≤ 0.021 mm — 624 s simulated in 338 s CPU
+(0.049 CPU-s per module per simulated second), past the 300 s a test may take.  Where that CPU
+goes: ``python -m bench physics`` (``fig18_swarm``; the magnetometer simulation is ≈ 30 % of it).
+The hinge tasks carry ``tip_max_deg``: the nodes the hinge struts sit on must not tilt while the
+front comes down (checked here from the truth too).
 """
 
 from __future__ import annotations

@@ -3,7 +3,6 @@ and the shipping rule of freesn_lab/localizer/compare.py."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,21 +24,15 @@ from freesn_lab.localizer.train import (
     train,
 )
 from freesn_lab.localizer.train_cli import TRAIN_STRUTS, TRAIN_VARIATION_SEED
-from freesn_sim.response import TableGrid
 from freesn_sim.shell import ShellModel, ShellParams
 from freesn_sim.variation import StrutVariation
+from tests.helpers import FAST_TABLE_GRID
 
 SHELL = ShellModel(ShellParams(l_max=64))
-FAST = TableGrid(
-    dtheta_fine=1.0, dtheta_coarse=4.0, dphi=3.0, gap_segments=((0.004, 0.001), (0.011, 0.0035))
-)
+FAST = FAST_TABLE_GRID
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _no_disk_cache() -> Iterator[None]:
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("FREESN_SIM_CACHE", "")
-        yield
+pytestmark = pytest.mark.usefixtures("no_disk_cache")
 
 
 def test_residual_offset_is_off_by_default_and_bounded_when_on() -> None:

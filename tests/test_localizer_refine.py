@@ -190,7 +190,7 @@ def test_refine_key_builds_the_refining_localizer(tmp_path: Path) -> None:
 
 
 def test_fit_kernels_match_their_references(shipped: ResponseModel) -> None:
-    """The LM's fused field + Jacobian (``ResponseModel.field_jacobian``) against the lookup and
+    """The LM's fused field + Jacobian (``FitKernel.field_jacobian``) against the lookup and
     its gradient assembled the long way and against central differences; the basis, Rodrigues
     and solve shortcuts against the project's / numpy's / scipy's versions."""
     from scipy.spatial.transform import Rotation
@@ -198,7 +198,7 @@ def test_fit_kernels_match_their_references(shipped: ResponseModel) -> None:
     from freesn_agent.frames import frames as sensor_frames
     from freesn_agent.frames import tangent_basis
     from freesn_agent.grid import grid
-    from freesn_agent.localizer import refine as rf
+    from freesn_agent.localizer import fit_kernel as fk
 
     rng = np.random.default_rng(11)
     ref = Refiner(shipped)
@@ -208,7 +208,7 @@ def test_fit_kernels_match_their_references(shipped: ResponseModel) -> None:
     h, g = rng.uniform(-math.pi, math.pi, k), rng.uniform(0.0, 0.0055, k)
     B, J = ref.field_and_jacobian(p, h, g)  # (k, 42, 3), (k, 42, 3, 4)
     n, e = tangent_basis(p)
-    np.testing.assert_allclose(np.stack(rf._basis(p)), np.stack([n, e]), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.stack(fk.basis_rows(p)), np.stack([n, e]), rtol=0, atol=1e-15)
     R = np.stack([np.cos(h)[:, None] * n + np.sin(h)[:, None] * e, p], axis=2)
     R = np.concatenate([R[:, :, :1], np.cross(p, R[:, :, 0])[:, :, None], R[:, :, 1:]], axis=2)
     sites, R_n_m = grid().sites, sensor_frames().R_n_m
@@ -240,18 +240,62 @@ def test_fit_kernels_match_their_references(shipped: ResponseModel) -> None:
         d = np.zeros((k, 3))
         if c < 3:
             d[:, c] = eps
-            num = (field(R @ rf._expm(d), g) - field(R @ rf._expm(-d), g)) / (2 * eps)
+            num = (field(R @ fk.expm_rows(d), g) - field(R @ fk.expm_rows(-d), g)) / (2 * eps)
         else:
             num = (field(R, g + 1e-3 * eps) - field(R, g - 1e-3 * eps)) / (2 * eps)
         err = np.abs(num - J[..., c]).max(axis=2) / (np.abs(J[..., c]).max(axis=2) + 1e-7)
         assert np.percentile(err, 95) < 1e-4, (c, np.percentile(err, 95))
     w = rng.normal(0.0, 0.3, (20, 3))
     w[0] = 0.0
-    np.testing.assert_allclose(rf._expm(w), Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        fk.expm_rows(w), Rotation.from_rotvec(w).as_matrix(), rtol=0, atol=1e-15
+    )
     A = rng.normal(size=(7, 7))
     A = A @ A.T + np.eye(7)
     rhs = rng.normal(size=7)
-    x = rf._solve(A, rhs)
+    x = fk.solve_small(A, rhs)
     assert x is not None
     np.testing.assert_allclose(x, np.linalg.solve(A, rhs), rtol=1e-12, atol=0)
-    assert rf._solve(np.zeros((3, 3)), np.ones(3)) is None
+    assert fk.solve_small(np.zeros((3, 3)), np.ones(3)) is None
+
+
+def test_component_major_kernels_match_the_lookup(shipped: ResponseModel) -> None:
+    """The refinement's re-laid-out tables (``fit_kernel``): the field, the start grid's lookup at
+    its fixed gaps and the Jacobian's gap column agree with ``ResponseModel.lookup`` (folded and
+    unfolded tables, φ across the wrap at 360°, θ at both poles)."""
+    from freesn_agent.localizer.fit_kernel import kernel_of
+    from freesn_agent.localizer.response_model import unfold_table
+
+    rng = np.random.default_rng(5)
+    v = random_unit(rng, 300)
+    v[:4] = [(0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (1.0, -1e-12, 0.0), (0.6, -1e-9, -0.8)]
+    unfolded = shipped.with_values(unfold_table(shipped.stored_values(), shipped.dphi) * 1.1)
+    for m in (shipped, unfolded):
+        kern = kernel_of(m)
+        assert kern is kernel_of(m)  # built once per model
+        gaps = rng.uniform(0.0, m.gap_max, 3)
+        x, y, z = (np.tile(v[:, c], (3, 1)) for c in range(3))  # (3 arrays, 300 points)
+        want = np.stack([m.lookup(v, np.full(len(v), g)) for g in gaps])  # (3, 300, 3)
+        got = np.moveaxis(kern.field(x, y, z, gaps), 0, -1)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12 * np.abs(want).max())
+        G = kern.field_jacobian(x, y, z, gaps, 1e-3)  # (3, 5, 3, 300)
+        np.testing.assert_allclose(np.moveaxis(G[:, 4], 0, -1), want, rtol=0, atol=1e-15)
+        _, _, bg = m.lookup_grad(np.tile(v, (3, 1)), np.repeat(gaps, len(v)))
+        np.testing.assert_allclose(
+            np.moveaxis(G[:, 3], 0, -1).reshape(-1, 3), 1e-3 * bg, rtol=0, atol=1e-15
+        )
+        start_gaps = (0.0, 0.001, 0.0025)
+        it, ft = kern.theta(v[:, 2])
+        heads = np.array([0.0, 2.0])[:, None]  # the same sensors seen from two headings
+        c, s = np.cos(heads), np.sin(heads)
+        sf = kern.start_field(
+            it, ft, c * v[:, 0] + s * v[:, 1], s * v[:, 0] - c * v[:, 1], start_gaps
+        )
+        for h in range(2):
+            vh = np.stack(
+                [c[h] * v[:, 0] + s[h] * v[:, 1], s[h] * v[:, 0] - c[h] * v[:, 1], v[:, 2]], 1
+            )
+            for k, g in enumerate(start_gaps):
+                ref = m.lookup(vh, np.full(len(v), g))
+                # the start grid's table is rounded to float32 once, as the lookup's own table
+                np.testing.assert_allclose(sf[h, :, k], ref, rtol=1e-6, atol=1e-12)

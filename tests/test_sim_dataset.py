@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,19 +25,14 @@ from freesn_sim.response import (
 )
 from freesn_sim.shell import ShellModel, ShellParams
 from freesn_sim.variation import StrutVariation
+from tests.helpers import FAST_TABLE_GRID
 
 # small, fast tables for tests (the default grid is checked against the direct model in bench)
 SHELL = ShellModel(ShellParams(l_max=64))
-FAST = TableGrid(
-    dtheta_fine=1.0, dtheta_coarse=4.0, dphi=3.0, gap_segments=((0.004, 0.001), (0.011, 0.0035))
-)
+FAST = FAST_TABLE_GRID
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _no_disk_cache() -> Iterator[None]:
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("FREESN_SIM_CACHE", "")
-        yield
+pytestmark = pytest.mark.usefixtures("no_disk_cache")
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ sensor max(1 % of |B|, 2 LSB of the MLX90393 at GAIN_SEL 0, RES 1).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -53,11 +52,7 @@ def ratio(model: np.ndarray, direct: np.ndarray) -> np.ndarray:
     return out
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _no_disk_cache() -> Iterator[None]:
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("FREESN_SIM_CACHE", "")
-        yield
+pytestmark = pytest.mark.usefixtures("no_disk_cache")
 
 
 @pytest.fixture(scope="module")

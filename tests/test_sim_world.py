@@ -634,7 +634,8 @@ MUTATORS = {
 def test_world_view_is_read_only_and_live() -> None:
     public = {n for n in dir(World) if not n.startswith("_")}
     reads = {n for n in dir(WorldView) if not n.startswith("_")}
-    assert public - reads == MUTATORS
+    # and the truth token: the kinematic World's own steps keep it (a view's reader has none)
+    assert public - reads == MUTATORS | {"truth_token"}
     assert not reads & MUTATORS
     w = load_scenario("triangle").build_world(seed=0)
     v = w.view()

@@ -142,3 +142,30 @@ def test_mpu6050_block_draws_read_the_same_numbers() -> None:
         for x, y in zip(a.read(om, sf, dt), b.read(om, sf, dt), strict=True):
             assert np.array_equal(x, y)
     assert np.array_equal(a.gyro_bias, b.gyro_bias)
+
+
+def test_an_array_read_again_at_its_pose_and_gap_gets_its_last_sums_back(
+    triangle: Swarm,
+) -> None:
+    """An array read again at the same pose and gap (it stands still while a neighbour swings;
+    here: the same state read twice) gets its direct sums back (``repeats``): exactly the first
+    read's values, within 20 nT of the uncached sums as every cached value."""
+    w = triangle.world
+    old = triangle.port.fields
+    fast = FieldTables(w, l_max=old.l_max, cache_dir=old.model.cache_dir, memo=False)
+    fast.prepare()  # fresh caches (the tables from disk): no pose has swung here yet
+    slow = FieldTables(w, l_max=old.l_max, cache_dir=old.model.cache_dir, memo=False)
+    slow.model = type(fast.model).__new__(type(fast.model))
+    slow.model.__dict__.update(fast.model.__dict__)
+    slow.model.gap_cache = False
+    nodes = list(w.node_ids)
+    rep0 = fast.model.caches["field"].repeats
+    worst = 0.0
+    for _ in range(3):
+        w.step(0.02)
+        a, again, b = fast.field_many(nodes), fast.field_many(nodes), slow.field_many(nodes)
+        for n in nodes:
+            assert np.array_equal(a[n], again[n])
+            worst = max(worst, float(np.abs(a[n] - b[n]).max()))
+    assert worst < 20e-9
+    assert fast.model.caches["field"].repeats > rep0

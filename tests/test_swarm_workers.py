@@ -152,3 +152,33 @@ def test_triangle_in_two_worker_processes_is_identified() -> None:
     d = res["datagrams"]
     assert d["sent"] > 1000 and d["unroutable"] == 0  # the agents' counters came back
     assert res["cpu_s_per_module_per_sim_s"] > 0
+
+
+def test_snapshot_pipe_skips_instead_of_blocking_when_a_worker_falls_behind() -> None:
+    """A worker that reads nothing: the world's snapshot sends never block (a 2 s send
+    timeout would raise), they stop after a few snapshots fill the pipe and resume, newest
+    first, once the worker has read what was queued."""
+    import socket
+    import struct
+    from multiprocessing.connection import Connection
+
+    from freesn_sim.swarm.workers import SNAPSHOT_BACKLOG, SnapshotPipe
+
+    mine, theirs = socket.socketpair()
+    mine.setsockopt(socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("ll", 2, 0))
+    world, worker = Connection(mine.detach()), Connection(theirs.detach())
+    try:
+        frame = 1 + 8 * 3060  # a fig9 x 10 worker's snapshot (55 modules)
+        pipe = SnapshotPipe(world, frame)
+        sent = [pipe.send(b"S" + np.full(3060, float(k)).tobytes()) for k in range(50)]
+        assert 1 <= sum(sent) <= SNAPSHOT_BACKLOG + 1 and pipe.skipped == 50 - sum(sent)
+        assert all(sent[: sum(sent)])  # the first ones went, the rest were skipped
+        got = []
+        while worker.poll(0.1):
+            got.append(np.frombuffer(worker.recv_bytes()[1:])[0])
+        assert got == list(range(sum(sent)))
+        assert pipe.send(b"S" + np.full(3060, 99.0).tobytes())  # room again
+        assert np.frombuffer(worker.recv_bytes()[1:])[0] == 99.0
+    finally:
+        world.close()
+        worker.close()

@@ -63,13 +63,58 @@ def sac_to_cart(mu: F64, k: NDArray[np.int64]) -> F64:
     """Eq. 3–5 for SAC ``mu`` ``(n, 3)`` in triangles ``k`` ``(n,)``: unit vectors ``(n, 3)``.
 
     Same maths as ``grid().sac_to_cart`` with the per-triangle constants cached (the grid method
-    rebuilds them on every call, which dominates at the few candidates of one frame).
+    rebuilds them on every call, which dominates at the few candidates of one frame).  Up to
+    :data:`_SCALAR_MAX` candidates (a frame's usual count) each 3 × 3 system is solved in plain
+    Python by Cramer's rule — ``p = (b₁ r₂×r₃ + b₂ r₃×r₁ + b₃ r₁×r₂) / (r₁ · r₂×r₃)`` for the rows
+    ``r`` of D — where numpy's batched solve costs more in call overhead than the arithmetic.
     """
+    if 0 < len(k) <= _SCALAR_MAX:
+        out = _sac_scalar(mu, k)
+        if out is not None:
+            return out
     crosses, sums, dots, areas = _sac_tables()
     t = np.tan(0.5 * areas[k][:, None] * mu)
     d = crosses[k] - t[:, :, None] * sums[k]
     p = np.linalg.solve(d, (t * dots[k])[..., None])[..., 0]
-    out: F64 = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    res: F64 = p / np.linalg.norm(p, axis=-1, keepdims=True)
+    return res
+
+
+#: candidates up to which :func:`sac_to_cart` solves in plain Python
+_SCALAR_MAX = 16
+
+
+@cache
+def _sac_lists() -> list[tuple[list[list[float]], list[list[float]], list[float], float]]:
+    """:func:`_sac_tables` as Python lists per triangle (crosses, sums, dots, area)."""
+    crosses, sums, dots, areas = _sac_tables()
+    return list(zip(crosses.tolist(), sums.tolist(), dots.tolist(), areas.tolist(), strict=True))
+
+
+def _sac_scalar(mu: F64, k: NDArray[np.int64]) -> F64 | None:
+    """:func:`sac_to_cart` by Cramer's rule per candidate; None if a system is singular (the
+    batched solve then raises, as it always did)."""
+    tab = _sac_lists()
+    out = np.empty((len(k), 3))
+    for i, (kk, m) in enumerate(zip(k.tolist(), mu.tolist(), strict=True)):
+        C, S, dt, area = tab[kk]
+        h = 0.5 * area
+        t = (math.tan(h * m[0]), math.tan(h * m[1]), math.tan(h * m[2]))
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = (
+            (C[j][0] - t[j] * S[j][0], C[j][1] - t[j] * S[j][1], C[j][2] - t[j] * S[j][2])
+            for j in range(3)
+        )
+        y0, y1, y2 = t[0] * dt[0], t[1] * dt[1], t[2] * dt[2]
+        # cofactor columns r₂×r₃, r₃×r₁, r₁×r₂ of the rows a, b, c
+        bc = (b1 * c2 - b2 * c1, b2 * c0 - b0 * c2, b0 * c1 - b1 * c0)
+        ca = (c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0)
+        ab = (a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0)
+        det = a0 * bc[0] + a1 * bc[1] + a2 * bc[2]
+        if det == 0.0:
+            return None
+        x = [(y0 * bc[c] + y1 * ca[c] + y2 * ab[c]) / det for c in range(3)]
+        inv = 1.0 / math.sqrt(x[0] * x[0] + x[1] * x[1] + x[2] * x[2])
+        out[i] = (x[0] * inv, x[1] * inv, x[2] * inv)
     return out
 
 
@@ -83,10 +128,10 @@ def nms(p: F64, score: F64, min_angle: float = DEFAULT_MIN_ANGLE) -> NDArray[np.
     if len(order) <= 1:
         return order.astype(np.int64)
     cos_min = math.cos(min_angle)
-    dots = p[order] @ p[order].T
+    dots = (p[order] @ p[order].T).tolist()
     keep: list[int] = []
-    for i in range(len(order)):
-        if all(dots[i, j] < cos_min for j in keep):
+    for i, row in enumerate(dots):
+        if all(row[j] < cos_min for j in keep):
             keep.append(i)
     return order[np.array(keep, dtype=np.int64)]
 

@@ -37,8 +37,12 @@ residual on in-model frames; the evaluation never uses that set).  The response 
 ``bench/bench_localizer.py`` (``pipeline_refined``; ``cold_split`` splits the start grid from the
 iterations).  At one to a few arrays a frame is a few hundred numpy calls on arrays of ~100
 elements, so the inner loop is written for the call count: one fused field + Jacobian kernel
-(:meth:`.ResponseModel.field_jacobian`), ``take`` for gathers, LAPACK's gesv without numpy's
-wrapper, plain Python for the per-array 3 × 3 maths (:func:`_basis`, :func:`_expm`).
+(:meth:`.fit_kernel.FitKernel.field_jacobian`) with the sensors as the last axis of every array
+(component-major: a numpy call whose innermost axis is 3 or 4 long costs several times one over
+the 42 sensors), residual rows numbered component-major so the Jacobian is one gather, ``take``
+for gathers, LAPACK's gesv without numpy's wrapper, plain Python for the per-array 3 × 3 maths
+(:func:`.fit_kernel.basis_rows`, :func:`.fit_kernel.expm_rows`); the start grid finds each
+sensor's θ cell once (it does not depend on the heading).
 """
 
 from __future__ import annotations
@@ -50,10 +54,16 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg.lapack import dgesv as _gesv
 
 from ..frames import frames
 from ..grid import grid
+from .fit_kernel import basis_rows as _basis
+from .fit_kernel import clip_inplace as _clip
+from .fit_kernel import expm_rows as _expm
+from .fit_kernel import heading_rows as _heading
+from .fit_kernel import kernel_of
+from .fit_kernel import solve_small as _solve
+from .fit_kernel import vehicle_rows as _vehicle
 from .postprocess import Detections
 from .response_model import ResponseModel
 
@@ -63,6 +73,8 @@ B64 = NDArray[np.bool_]
 #: normalised residuals are capped here in the acceptance statistic: one stuck sensor near an
 #: array must not reject a fit that many sensors confirm
 _CAP = 10.0
+#: a step below these (rad: the tilts ω_x, ω_y, the heading ω_z) has converged
+_CONVERGED = np.array([1e-4, 1e-4, 1e-3])
 
 
 @dataclass(frozen=True)
@@ -102,8 +114,9 @@ class RefineSettings:
         return out
 
 
-#: the start grid: headings, gap index and gap per start, [n e p] → R_n_v per start, gaps (m)
-_Grid = tuple[F64, NDArray[np.int64], F64, F64, tuple[float, ...]]
+#: the start grid: headings (rad), ``[cos sin; sin −cos]`` per heading ``(2h, 2)``,
+#: ``M (h, 3, 3)`` with ``[n e p] M = R_n_v``, gaps (m)
+_Grid = tuple[F64, F64, F64, tuple[float, ...]]
 
 
 @dataclass
@@ -118,8 +131,9 @@ class Fit:
     cost: float  # robust cost of the whole frame
     iterations: int
     ok: B64 = field(default_factory=lambda: np.zeros(0, dtype=bool))  # (k,) passed the test
-    # the Jacobian (not normalised) of the usable axes ``jac_rows`` at positions ``jac_p``, kept
-    # for the next frame's warm step (:meth:`Refiner.refine`), and how many frames it served
+    # the Jacobian (not normalised, ``(4k + 3, rows)``: parameters × the usable axes ``jac_rows``,
+    # numbered component-major ``c · 42 + sensor``) at positions ``jac_p``, kept for the next
+    # frame's warm step (:meth:`Refiner.refine`), and how many frames it served
     jac: F64 | None = None
     jac_rows: NDArray[np.int64] | None = None
     jac_p: F64 | None = None
@@ -128,92 +142,9 @@ class Fit:
     pred: F64 | None = None  # (42, 3) T sensor frames: the fitted field, background included
 
 
-def _solve(A: F64, b: F64) -> F64 | None:
-    """``A⁻¹ b`` by LAPACK's gesv (LU, partial pivoting: what ``np.linalg.solve`` calls, without
-    its ≈ 9 µs of wrapping), None when ``A`` is singular."""
-    _, _, x, info = _gesv(A, b)
-    return None if info != 0 else np.asarray(x)
-
-
-def _clip(x: F64, lim: float) -> None:
-    """``x`` clipped to ``[−lim, lim]`` in place (two ufuncs; ``np.clip`` costs 5× here)."""
-    np.minimum(x, lim, out=x)
-    np.maximum(x, -lim, out=x)
-
-
-def _expm(w: F64) -> F64:
-    """Rotation matrices ``(n, 3, 3)`` of rotation vectors ``w (n, 3)`` (Rodrigues,
-    ``I + sin θ/θ [w]× + (1 − cos θ)/θ² [w]×²``).
-
-    Plain Python per row: ``n`` is the number of arrays of a frame (≤ 12), where the dozen numpy
-    calls of the vectorised form cost more than the arithmetic."""
-    out = np.empty((len(w), 3, 3))
-    for i, (x, y, z) in enumerate(w.tolist()):
-        th = math.sqrt(x * x + y * y + z * z)
-        if th < 1e-8:
-            a, b = 1.0, 0.5
-        else:
-            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
-        xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-        out[i] = (
-            (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y),
-            (b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x),
-            (b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)),
-        )
-    return out
-
-
 def _rot(fit: Fit) -> F64:
     """``R_n_v (k, 3, 3)`` of a fit's arrays."""
-    if fit.R is not None:
-        return fit.R
-    n, e = _basis(fit.p_n)
-    c, s = np.cos(fit.heading)[:, None], np.sin(fit.heading)[:, None]
-    R = np.empty((len(fit.p_n), 3, 3))
-    R[:, :, 0] = c * n + s * e
-    R[:, :, 1] = s * n - c * e
-    R[:, :, 2] = fit.p_n
-    return R
-
-
-def _heading(p: F64, x: F64) -> F64:
-    """Heading (rad, ``(k,)``) of vehicle x axes ``x (k, 3)`` at ``p (k, 3)``
-    (:func:`~freesn_agent.frames.heading_of` with :func:`_basis`)."""
-    n, e = _basis(p)
-    out: F64 = np.arctan2((x * e).sum(axis=1), (x * n).sum(axis=1))
-    return out
-
-
-def _basis(p: F64) -> tuple[F64, F64]:
-    """:func:`~freesn_agent.frames.tangent_basis` of unit vectors ``p (k, 3)`` (north, east).
-
-    Away from the poles north is ``(z − p_z p)/|·|`` and east ``n × p = (z × p)/|·|``
-    ``= (−p_y, p_x, 0)/|·|``; at a pole the reference is x (:func:`_basis_ref`).  Plain Python
-    per row, as :func:`_expm`."""
-    n, e = np.empty_like(p), np.zeros_like(p)
-    for i, (x, y, z) in enumerate(p.tolist()):
-        if abs(z) > 1.0 - 1e-12:
-            return _basis_ref(p)
-        nx, ny, nz = -z * x, -z * y, 1.0 - z * z
-        inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
-        n[i] = (nx * inv, ny * inv, nz * inv)
-        e[i, 0], e[i, 1] = -y * inv, x * inv
-    return n, e
-
-
-def _basis_ref(p: F64) -> tuple[F64, F64]:
-    """:func:`_basis` with a reference vector per row (z, or x at a pole)."""
-    polar = np.abs(p[:, 2]) > 1.0 - 1e-12
-    ref = np.zeros_like(p)
-    ref[:, 2] = 1.0
-    ref[polar] = (1.0, 0.0, 0.0)
-    n = ref - (p * ref).sum(axis=1, keepdims=True) * p
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    e = np.empty_like(p)  # n × p
-    e[:, 0] = n[:, 1] * p[:, 2] - n[:, 2] * p[:, 1]
-    e[:, 1] = n[:, 2] * p[:, 0] - n[:, 0] * p[:, 2]
-    e[:, 2] = n[:, 0] * p[:, 1] - n[:, 1] * p[:, 0]
-    return n, e
+    return fit.R if fit.R is not None else _vehicle(fit.p_n, fit.heading)
 
 
 def _groups(models: Sequence[ResponseModel]) -> list[tuple[ResponseModel, B64]]:
@@ -241,12 +172,20 @@ class Refiner:
         self.sites = grid().sites  # (42, 3)
         self.R_n_m = frames().R_n_m  # (42, 3, 3)
         self.R_m_n = np.ascontiguousarray(np.transpose(self.R_n_m, (0, 2, 1)))
+        # component-major copies for the kernels (:mod:`.fit_kernel`: sensors last)
+        self._sites_t = np.ascontiguousarray(self.sites.T)  # (3, 42)
+        self._Rmn_t = np.ascontiguousarray(np.transpose(self.R_m_n, (1, 2, 0)))  # [i, j, s]
+        #: ∂(R_m_n u)/∂u of the 126 sensor axes, numbered component-major (c · 42 + s): (3, 126)
+        self._du = np.ascontiguousarray(np.transpose(self.R_m_n, (2, 1, 0)).reshape(3, 126))
         s = self.settings
         self._noise = np.array([s.noise_xy, s.noise_xy, s.noise_z]) ** 2 + s.offset_sigma**2
-        self._noise_flat = np.tile(self._noise, 42)  # (126,) per sensor axis
+        self._noise_t = np.repeat(self._noise, 42)  # (126,) per sensor axis, component-major
         self._cos_near = math.cos(math.radians(s.near_deg))
+        mm = s.max_move_deg  # may be ∞ (no limit)
+        self._cos_move = math.cos(math.radians(mm)) if mm < 180.0 else -math.inf
         self._e2_cap = (10.0 * s.huber) ** 2
         self._grids: dict[bool, _Grid] = {}
+        self._offsets: dict[int, NDArray[np.int64]] = {}
         self.last: Fit | None = None  # diagnostics of the last refine() call
         self._prev: Fit | None = None  # accepted fits of the last call (warm starts)
         self._prev_models: list[int] = []  # id() of their response models
@@ -257,43 +196,61 @@ class Refiner:
             return [self.model] * k
         return [m if m is not None else self.model for m in models]
 
-    def _field(
-        self,
-        R: F64,
-        gap: F64,
-        models: Sequence[ResponseModel],
-        sensors: NDArray[np.int64] | None = None,
-    ) -> F64:
-        """Node-frame field ``(n, s, 3)`` of ``n`` arrays with rotations ``R (n, 3, 3)`` (R_n_v)
-        at the sensors ``sensors`` (default all 42)."""
-        sites = self.sites if sensors is None else self.sites[sensors]
-        v = np.matmul(sites, R)  # (n, s, 3): Rᵀ s, sensor directions in each array frame
+    def _directions(self, R: F64) -> tuple[F64, F64, F64]:
+        """Sensor directions in each array frame, ``Rᵀ s``: components ``x, y, z (n, 42)``."""
+        v = np.matmul(np.swapaxes(R, 1, 2), self._sites_t)  # (n, 3, 42)
+        return v[:, 0], v[:, 1], v[:, 2]
+
+    def _array_fields(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> F64:
+        """Each array's field in its own frame ``(3, n, 42)`` at the 42 sensors, for rotations
+        ``R (n, 3, 3)`` (R_n_v) and gaps ``(n,)`` m; one kernel call per response model."""
+        x, y, z = self._directions(R)
         groups = _groups(models)
         if len(groups) == 1:
-            bv = groups[0][0]._eval(v, gap, False)[0]
-        else:
-            bv = np.empty(v.shape)
-            for mdl, sel in groups:
-                bv[sel] = mdl._eval(v[sel], gap[sel], False)[0]
-        out: F64 = np.matmul(bv, np.transpose(R, (0, 2, 1)))  # R bv
+            bv: F64 = kernel_of(groups[0][0]).field(x, y, z, gap)
+            return bv
+        bv = np.empty((3, len(R), 42))
+        for mdl, sel in groups:
+            bv[:, sel] = kernel_of(mdl).field(x[sel], y[sel], z[sel], gap[sel])
+        return bv
+
+    def _node_fields(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> F64:
+        """Node-frame field ``(n, 3, 42)`` of ``n`` arrays with rotations ``R (n, 3, 3)``
+        (R_n_v) and gaps ``(n,)`` m at the 42 sensors."""
+        bv = self._array_fields(R, gap, models)
+        out: F64 = np.matmul(R, np.swapaxes(bv, 0, 1))  # R bv
         return out
 
-    def _field_grad(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> tuple[F64, F64]:
-        """Sensor-frame field ``(n, 42, 3)`` of each array and its Jacobian ``(n, 42, 3, 4)``
-        with respect to ``(ω_x, ω_y, ω_z, gap mm)``, ``R ← R Exp(ω)`` (rotation in the array
-        frame: ω_x, ω_y tilt p_n towards −y_V / +x_V, ω_z turns the heading;
-        :meth:`.ResponseModel.field_jacobian`)."""
-        v = np.matmul(self.sites, R)  # (n, 42, 3)
+    def _field(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> F64:
+        """Node-frame field ``(n, 42, 3)`` of ``n`` arrays with rotations ``R (n, 3, 3)`` (R_n_v)
+        at the 42 sensors."""
+        out: F64 = np.swapaxes(self._node_fields(R, gap, models), 1, 2)
+        return out
+
+    def _sensor_field(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> F64:
+        """The arrays' summed field in the sensor frames, component-major ``(3, 42)``."""
+        bv = self._array_fields(R, gap, models)
+        Q = np.matmul(np.swapaxes(R, 1, 2)[None], self._Rmn_t[:, None])  # R_m_n R (i, a, c, s)
+        out: F64 = np.einsum("iacs,cas->is", Q, bv)
+        return out
+
+    def _field_grad(self, R: F64, gap: F64, models: Sequence[ResponseModel]) -> F64:
+        """Sensor-frame field and Jacobian, component-major ``(3, 5, n, 42)``: ``[i, q, a, s]``
+        is sensor s's axis i of ``∂B/∂(ω_x, ω_y, ω_z, gap mm)`` (q < 4) and of ``B`` (q = 4) of
+        array a, ``R ← R Exp(ω)`` (rotation in the array frame: ω_x, ω_y tilt p_n towards
+        −y_V / +x_V, ω_z turns the heading; :meth:`.fit_kernel.FitKernel.field_jacobian`)."""
+        x, y, z = self._directions(R)
         groups = _groups(models)
         if len(groups) == 1:
-            M = groups[0][0].field_jacobian(v, gap, 1e-3)  # (n, 42, 3, 5), gap per mm
+            G = kernel_of(groups[0][0]).field_jacobian(x, y, z, gap, 1e-3)  # (3, 5, n, 42)
         else:
-            M = np.empty((len(R), 42, 3, 5))
+            G = np.empty((3, 5, len(R), 42))
             for mdl, sel in groups:
-                M[sel] = mdl.field_jacobian(v[sel], gap[sel], 1e-3)
-        Q = np.matmul(self.R_m_n[None], R[:, None])  # (n, 42, 3, 3): array frame -> sensor m
-        QM = np.matmul(Q, M)
-        return QM[..., 4], QM[..., :4]
+                G[:, :, sel] = kernel_of(mdl).field_jacobian(x[sel], y[sel], z[sel], gap[sel], 1e-3)
+        # array frame → sensor frame m: Q = R_m_n R, Q[i, a, c, s]
+        Q = np.matmul(np.swapaxes(R, 1, 2)[None], self._Rmn_t[:, None])
+        out: F64 = np.einsum("iacs,cqas->iqas", Q, G)
+        return out
 
     def field_and_jacobian(
         self, p: F64, heading: F64, gap: F64, models: Sequence[ResponseModel | None] | None = None
@@ -301,52 +258,65 @@ class Refiner:
         """Sensor-frame field ``(k, 42, 3)`` of ``k`` arrays at ``(p, heading, gap)`` and its
         Jacobian ``(k, 42, 3, 4)`` with respect to (rotation about the array's x, y, z axes in
         rad — x and y move ``p_n`` on the sphere —, gap in mm)."""
-        fit = Fit(
-            p, np.asarray(heading, float), np.asarray(gap, float), np.zeros(3), p[:, 0], 0.0, 0
+        g = np.asarray(gap, float)
+        G = self._field_grad(
+            _vehicle(p, np.asarray(heading, float)), g, self._models(models, len(p))
         )
-        return self._field_grad(_rot(fit), fit.gap, self._models(models, len(p)))
+        return np.transpose(G[:, 4], (1, 2, 0)), np.transpose(G[:, :4], (2, 3, 0, 1))
 
     # ------------------------------------------------------------------ fit
     def _start(
         self, meas: F64, use: B64, p0: F64, models: Sequence[ResponseModel]
     ) -> tuple[F64, F64]:
-        """Best (heading, gap) per array on the start grid, judged on its near sensors."""
+        """Best (heading, gap) per array on the start grid, judged on its near sensors.
+
+        A sensor's polar angle in the array frame is ``arccos(s · p)`` under every heading, so its
+        θ cell is found once; only φ turns with the heading (:meth:`.FitKernel.start_field`)."""
         s = self.settings
-        H, K, G, M, gaps = self._grid(all(m.fold for m in models))
+        hs, CS, M, gaps = self._grid(all(m.fold for m in models))
+        nh = len(hs)
         n_, e_ = _basis(p0)
         F = np.stack([n_, e_, p0], axis=2)  # (k, 3, 3) columns north, east, p
+        ng = len(gaps)
         out_h, out_g = np.empty(len(p0)), np.empty(len(p0))
         for j, p in enumerate(p0):
             near = np.flatnonzero((self.sites @ p) > self._cos_near)
-            R = np.matmul(F[j], M)  # vehicle_matrix(p, H): x = c n + s e, y = p × x
-            v = np.matmul(self.sites.take(near, axis=0), R)  # (c, s, 3) sensor directions
-            bv = models[j].lookup_slices(v, K, gaps)  # (c, s, 3) array frames
-            f = np.matmul(bv, np.transpose(R, (0, 2, 1)))  # (c, s, 3) node frame
-            fs = np.matmul(self.R_m_n.take(near, axis=0), f[..., None])[..., 0]
-            sig2 = self._noise + (s.rel_error**2) * (fs * fs).sum(-1, keepdims=True)
-            e2 = np.minimum((fs - meas.take(near, axis=0)) ** 2 / sig2, self._e2_cap)  # robust
-            best = int(np.argmin((e2 * use.take(near, axis=0)).sum(axis=(1, 2))))
-            out_h[j], out_g[j] = H[best], G[best]
+            kern = kernel_of(models[j])
+            abz = F[j].T @ self._sites_t.take(near, axis=1)  # s·n, s·e, s·p  (3, c)
+            it, ft = kern.theta(abz[2])
+            # x_V = cos H n + sin H e, y_V = p × x_V = sin H n − cos H e:  (2h, c)
+            vxy = CS @ abz[:2]
+            bv = kern.start_field(it, ft, vxy[:nh], vxy[nh:], gaps)  # (h, c, g, 3) array frames
+            # to the sensor frames: Q = R_m_n [n e p] M_H  (h, c, 3, 3)
+            Q = np.matmul(np.matmul(self.R_m_n.take(near, axis=0), F[j])[None], M[:, None])
+            fs = np.matmul(bv, np.swapaxes(Q, -1, -2))  # (h, c, g, 3)
+            sig2 = self._noise + (s.rel_error**2) * (fs * fs).sum(axis=-1, keepdims=True)
+            e2 = np.minimum((fs - meas.take(near, axis=0)[:, None]) ** 2 / sig2, self._e2_cap)
+            e2 *= use.take(near, axis=0)[:, None]  # robust, usable axes only
+            best = int(np.argmin(e2.sum(axis=(1, 3)).ravel()))
+            out_h[j], out_g[j] = hs[best // ng], gaps[best % ng]
         return out_h, out_g
 
     def _grid(self, symmetric: bool) -> _Grid:
-        """The start grid (cached): headings ``H``, gap index ``K`` and gap ``G`` (m) per start,
-        ``M (starts, 3, 3)`` with ``[n e p] M = R_n_v`` (x = cos H n + sin H e, y = p × x) and
-        the gaps (m) — over 180° for a symmetric table."""
+        """The start grid (cached): headings ``(h,)`` rad, ``CS (2h, 2)`` mapping a sensor's
+        ``(s·n, s·e)`` to its ``x_V`` (rows ``:h``) and ``y_V`` (rows ``h:``) components,
+        ``M (h, 3, 3)`` and the gaps (m) — over 180° for a symmetric table; every heading with
+        every gap."""
         if symmetric not in self._grids:
             s = self.settings
             nh = s.headings if symmetric else 2 * s.headings
-            hs = np.arange(nh) * ((math.pi if symmetric else 2.0 * math.pi) / nh)
+            hs: F64 = np.arange(nh, dtype=np.float64) * (
+                (math.pi if symmetric else 2 * math.pi) / nh
+            )
             gaps = tuple(g * 1e-3 for g in s.gaps_mm)
-            gs = np.asarray(gaps)
-            H = np.repeat(hs, len(gs))
-            K = np.tile(np.arange(len(gs)), nh)  # start gaps: the table sliced there once
-            M = np.zeros((len(H), 3, 3))
-            M[:, 0, 0] = np.cos(H)
-            M[:, 1, 1] = -np.cos(H)
-            M[:, 1, 0] = M[:, 0, 1] = np.sin(H)
+            c, sn = np.cos(hs), np.sin(hs)
+            CS = np.concatenate([np.stack([c, sn], 1), np.stack([sn, -c], 1)])  # (2h, 2)
+            M = np.zeros((nh, 3, 3))  # [n e p] M = R_n_v: x = cos H n + sin H e, y = p × x
+            M[:, 0, 0] = np.cos(hs)
+            M[:, 1, 1] = -np.cos(hs)
+            M[:, 1, 0] = M[:, 0, 1] = np.sin(hs)
             M[:, 2, 2] = 1.0
-            self._grids[symmetric] = (H, K, gs[K], M, gaps)
+            self._grids[symmetric] = (hs, CS, M, gaps)
         return self._grids[symmetric]
 
     def fit(
@@ -367,19 +337,16 @@ class Refiner:
         s = self.settings
         k = len(p0)
         mods = self._models(models, k)
-        fin = np.isfinite(readings)
-        meas = np.where(fin, readings, 0.0)
-        use = fin & alive[:, None] & (np.abs(meas) < s.clip)
-        p0 = p0 / np.linalg.norm(p0, axis=1, keepdims=True)
+        meas, use = self._usable(readings, alive)
+        p0 = p0 / np.sqrt(np.einsum("ij,ij->i", p0, p0))[:, None]
         n_iter = max_iter if max_iter is not None else s.max_iter + s.iter_per_array * (k - 1)
         if heading0 is not None and gap0 is not None:
-            return self._lm(
-                meas, use, p0, np.asarray(heading0, float), np.asarray(gap0, float), mods, n_iter
-            )
+            R0 = _vehicle(p0, np.asarray(heading0, float))
+            return self._lm(meas, use, R0, np.asarray(gap0, float), mods, n_iter)
         h0, g0 = self._start(meas, use, p0, mods)
         heading0 = h0 if heading0 is None else np.asarray(heading0, dtype=np.float64)
         gap0 = g0 if gap0 is None else np.asarray(gap0, dtype=np.float64)
-        fit = self._lm(meas, use, p0, heading0, gap0, mods, n_iter)
+        fit = self._lm(meas, use, _vehicle(p0, heading0), gap0, mods, n_iter)
         bad = fit.rms_near > s.restart_rms
         if k > 1 and bad.any():
             # a start spoiled by a neighbour's field: start those arrays again on the readings
@@ -390,19 +357,27 @@ class Refiner:
                 clean = meas - np.matmul(self.R_m_n, rest[..., None])[..., 0]
                 hj, gj = self._start(clean, use, fit.p_n[j : j + 1], [mods[j]])
                 fit.heading[j], fit.gap[j] = hj[0], gj[0]
-            again = self._lm(meas, use, fit.p_n, fit.heading, fit.gap, mods, n_iter)
+            R1 = _vehicle(fit.p_n, fit.heading)
+            again = self._lm(meas, use, R1, fit.gap, mods, n_iter)
             if again.cost < fit.cost:
                 fit = again
         # an asymmetric (calibrated) array's field is nearly symmetric under a half turn: the
         # start grid cannot tell ψ from ψ + π at the network's position — try the other branch
         # of each such array (the others held at their fit) and keep it if the frame fits better
         for ja in [i for i, m in enumerate(mods) if not m.fold]:
-            h = fit.heading.copy()
-            h[ja] += np.pi
-            alt = self._lm(meas, use, fit.p_n, h, fit.gap, mods, n_iter)
+            R2 = _rot(fit).copy()
+            R2[ja, :, :2] *= -1.0  # ψ + π: x and y turn over, p stays
+            alt = self._lm(meas, use, R2, fit.gap, mods, n_iter)
             if alt.cost < fit.cost:
                 fit = alt
         return fit
+
+    def _usable(self, readings: F64, alive: B64) -> tuple[F64, B64]:
+        """Readings with NaN as 0 and the usable axes ``(42, 3)``: finite, alive, not clipped."""
+        fin = np.isfinite(readings)
+        meas = np.where(fin, readings, 0.0)
+        use: B64 = fin & alive[:, None] & (np.abs(meas) < self.settings.clip)
+        return meas, use
 
     def _bg(self, u: F64) -> F64:
         return np.broadcast_to(u, (42, 3))
@@ -411,31 +386,29 @@ class Refiner:
         self,
         meas: F64,
         use: B64,
-        p0: F64,
-        heading0: F64,
+        R0: F64,
         gap0: F64,
         mods: Sequence[ResponseModel],
         n_iter: int,
     ) -> Fit:
-        """Levenberg–Marquardt from ``(p0, heading0, gap0)`` (see :meth:`fit`)."""
+        """Levenberg–Marquardt from rotations ``R0 (k, 3, 3)`` (R_n_v) and gaps ``gap0 (k,)`` m
+        (see :meth:`fit`).  Residual rows are the usable sensor axes, component-major."""
         s = self.settings
-        k = len(p0)
+        k = len(R0)
         gmax = min(m.gap_max for m in mods)
-        n_, e_ = _basis(p0)
-        c, sh = np.cos(heading0)[:, None], np.sin(heading0)[:, None]
-        R = np.empty((k, 3, 3))
-        R[:, :, 0] = c * n_ + sh * e_
-        R[:, :, 1] = sh * n_ - c * e_
-        R[:, :, 2] = p0
-        gap = np.clip(np.asarray(gap0, dtype=np.float64), 0.0, gmax)
+        R = R0
+        gap = np.minimum(np.maximum(np.asarray(gap0, dtype=np.float64), 0.0), gmax)
         u = np.zeros(3)
-        rows = np.flatnonzero(use.ravel())
-        sens = rows // 3
-        meas_r = meas.ravel()[rows]
-        noise_r = self._noise_flat.take(rows)
-        Rmn = self.R_m_n.reshape(126, 3)
-        Jr0 = np.zeros((len(rows), 4 * k + 3))
-        Jr0[:, 4 * k :] = Rmn.take(rows, axis=0)  # ∂b_s/∂u
+        rows = np.flatnonzero(use.T.ravel())  # c · 42 + s
+        sens = rows % 42
+        meas_r = meas.T.ravel().take(rows)
+        noise_r = self._noise_t.take(rows)
+        nr = len(rows)
+        # gather of the Jacobian rows (a, q) × (c, s) from _field_grad's (3, 5, k, 42) block
+        col = (rows // 42) * (5 * k * 42) + sens
+        jidx = self._jac_offsets(k)[:, None] + col  # (4k, rows)
+        Jr0 = np.empty((4 * k + 3, nr))
+        Jr0[4 * k :] = self._du.take(rows, axis=1)  # ∂b_s/∂u
         eps2, c_h = s.rel_error**2, s.huber
         lam = 1e-3
         best: tuple[Any, ...] | None = None  # cost, R, gap, u, J, r, w, J not normalised, pred
@@ -444,12 +417,13 @@ class Refiner:
         for it in range(1, n_iter + 2):
             final = final or it > n_iter
             if final:
-                f = self._field(R, gap, mods)  # node frame
-                bs = np.matmul(self.R_m_n, f.sum(axis=0)[..., None])[None, ..., 0]
+                bs = self._sensor_field(R, gap, mods)  # (3, 42)
             else:
-                bs, Jb = self._field_grad(R, gap, mods)
-            pred = bs.sum(axis=0).ravel() + Rmn @ u  # (126,)
-            mag2 = (pred * pred).reshape(42, 3).sum(axis=1)
+                G = self._field_grad(R, gap, mods)
+                bs = G[:, 4, 0] if k == 1 else G[:, 4].sum(axis=1)
+            pred = bs.ravel() + u @ self._du  # (126,) component-major
+            P = pred.reshape(3, 42)
+            mag2 = np.einsum("ij,ij->j", P, P)  # |B̂|² per sensor
             sig = np.sqrt(noise_r + eps2 * mag2.take(sens))
             r = (pred.take(rows) - meas_r) / sig
             a = np.abs(r)
@@ -467,32 +441,54 @@ class Refiner:
             else:
                 lam = max(lam / 3.0, 1e-7)
                 w = c_h / np.maximum(a, c_h)  # Huber weights: 1 inside the knee, c/|r| beyond
-                Jr = Jr0.copy()  # (n_obs, 4k + 3): per array (ω, gap mm), then u
-                Jr[:, : 4 * k] = np.transpose(Jb, (1, 2, 0, 3)).reshape(126, 4 * k).take(rows, 0)
-                J = Jr / sig[:, None]
+                Jr = Jr0.copy()  # (4k + 3, n_obs): per array (ω, gap mm), then u
+                G.take(jidx, out=Jr[: 4 * k])
+                J = Jr / sig
                 best = (cost, R, gap, u, J, r, w, Jr, pred)
-            JW = J * w[:, None]
-            A = J.T @ JW
+            JW = J * w
+            A = JW @ J.T
             Ad = A.reshape(-1)[:: len(A) + 1]  # the diagonal (a view)
             Ad *= 1.0 + lam
             Ad += 1e-9
-            delta = _solve(A, -(JW.T @ r))
+            delta = _solve(A, -(JW @ r))
             if delta is None:
                 break
-            dx = delta[: 4 * k].reshape(k, 4)
-            _clip(dx[:, :3], 0.05)  # ≤ 3° per step
-            adx = np.abs(dx)
-            if adx[:, :2].max() < 1e-4 and adx[:, 2].max() < 1e-3:
-                final = True  # converged to < 0.006°: one last look at the (tiny) step
-            R = np.matmul(best[1], _expm(dx[:, :3]))
-            gap = np.minimum(np.maximum(best[2] + dx[:, 3] * 1e-3, 0.0), gmax)
+            if k == 1:  # the step below in plain Python (one array: a frame's usual case)
+                d0, d1, d2, d3 = delta[:4].tolist()
+                w1 = [
+                    min(max(d0, -0.05), 0.05),
+                    min(max(d1, -0.05), 0.05),
+                    min(max(d2, -0.05), 0.05),
+                ]
+                if abs(w1[0]) < 1e-4 and abs(w1[1]) < 1e-4 and abs(w1[2]) < 1e-3:
+                    final = True
+                R = np.matmul(best[1], _expm(np.array([w1])))
+                gap = np.array([min(max(float(best[2][0]) + d3 * 1e-3, 0.0), gmax)])
+            else:
+                dx = delta[: 4 * k].reshape(k, 4)
+                w3 = dx[:, :3]
+                _clip(w3, 0.05)  # ≤ 3° per step
+                if (np.abs(w3) < _CONVERGED).all():
+                    final = True  # converged to < 0.006°: one last look at the (tiny) step
+                R = np.matmul(best[1], _expm(w3))
+                gap = np.minimum(np.maximum(best[2] + dx[:, 3] * 1e-3, 0.0), gmax)
             u = best[3] + delta[4 * k :]
         assert best is not None
         cost, R, gap, u, _J, r, _w, Jr, pred = best
         p = R[:, :, 2].copy()
         fit = Fit(p, _heading(p, R[:, :, 0]), gap, u, self._rms_near(p, r, sens, use), cost, it)
-        fit.jac, fit.jac_rows, fit.jac_p, fit.R, fit.pred = Jr, rows, p, R, pred.reshape(42, 3)
+        fit.jac, fit.jac_rows, fit.jac_p, fit.R = Jr, rows, p, R
+        fit.pred = pred.reshape(3, 42).T
         return fit
+
+    def _jac_offsets(self, k: int) -> NDArray[np.int64]:
+        """Offsets ``(4k,)`` of the Jacobian column (array a, parameter q), ordered a · 4 + q, in
+        :meth:`_field_grad`'s ``(3, 5, k, 42)`` block (cached per k)."""
+        out = self._offsets.get(k)
+        if out is None:
+            out = ((np.arange(4) * k)[None, :] + np.arange(k)[:, None]).ravel() * 42
+            self._offsets[k] = out
+        return out
 
     def _rms_near(self, p: F64, r: F64, sens: NDArray[np.int64], use: B64) -> F64:
         """Per array: RMS of the (capped) normalised residuals ``r`` on its near sensors."""
@@ -504,34 +500,32 @@ class Refiner:
     def _chord(self, meas: F64, use: B64, prev: Fit, mods: Sequence[ResponseModel]) -> Fit | None:
         """One Gauss–Newton step from the previous frame's fit with its Jacobian (a chord step:
         one table lookup, no derivatives); None when that Jacobian cannot serve (other axes)."""
-        rows = np.flatnonzero(use.ravel())
+        rows = np.flatnonzero(use.T.ravel())
         if prev.jac is None or prev.jac_rows is None or not np.array_equal(rows, prev.jac_rows):
             return None
         s = self.settings
         k = len(prev.p_n)
         R = _rot(prev)
-        f = self._field(R, prev.gap, mods)
-        Rmn = self.R_m_n.reshape(126, 3)
-        pred = np.matmul(self.R_m_n, f.sum(axis=0)[..., None]).ravel() + Rmn @ prev.background
-        sens = rows // 3
-        mag2 = (pred.reshape(42, 3) ** 2).sum(axis=1)
-        noise_r = self._noise_flat.take(rows)
-        sig = np.sqrt(noise_r + s.rel_error**2 * mag2[sens])
-        r = (pred[rows] - meas.ravel()[rows]) / sig
+        pred = self._sensor_field(R, prev.gap, mods).ravel() + prev.background @ self._du
+        sens = rows % 42
+        pp = pred * pred
+        mag2 = pp[:42] + pp[42:84] + pp[84:]
+        sig = np.sqrt(self._noise_t.take(rows) + s.rel_error**2 * mag2.take(sens))
+        r = (pred.take(rows) - meas.T.ravel().take(rows)) / sig
         a = np.abs(r)
         w = s.huber / np.maximum(a, s.huber)
-        J = prev.jac / sig[:, None]
-        JW = J * w[:, None]
-        A = J.T @ JW
+        J = prev.jac / sig
+        JW = J * w
+        A = JW @ J.T
         A[np.diag_indices_from(A)] *= 1.0 + 1e-3
-        delta = _solve(A, -(JW.T @ r))
+        delta = _solve(A, -(JW @ r))
         if delta is None:
             return None
         dx = delta[: 4 * k].reshape(k, 4)
-        np.clip(dx[:, :3], -0.05, 0.05, out=dx[:, :3])
+        _clip(dx[:, :3], 0.05)
         R = np.matmul(R, _expm(dx[:, :3]))
         gap = np.clip(prev.gap + dx[:, 3] * 1e-3, 0.0, min(m.gap_max for m in mods))
-        r_new = r + J @ delta  # the linearised residual after the step
+        r_new = r + delta @ J  # the linearised residual after the step
         p = R[:, :, 2].copy()
         an = np.abs(r_new)
         cost = float(np.sum(np.where(an > s.huber, 2 * s.huber * an - s.huber**2, r_new * r_new)))
@@ -551,12 +545,12 @@ class Refiner:
     def accept(self, fit: Fit, p_net: F64) -> B64:
         """Per array: does the fit hold (residual, move, gap range; module docstring)?"""
         s = self.settings
-        move = np.degrees(np.arccos(np.clip(np.sum(fit.p_n * p_net, axis=1), -1.0, 1.0)))
+        cos_move = np.sum(fit.p_n * p_net, axis=1)  # moved ≤ max_move_deg ⟺ cos ≥ cos(max)
         gmax = self.model.gap_max
         ok: B64 = (
             np.isfinite(fit.rms_near)
             & (fit.rms_near <= s.max_rms)
-            & (move <= s.max_move_deg)
+            & (cos_move >= self._cos_move)
             & (fit.gap < gmax - 1e-4)
         )
         return ok
@@ -591,24 +585,21 @@ class Refiner:
             # just identified — may flip the heading by π: start that frame from the grid)
             same_models = [id(m) for m in mods] == [self._prev_models[q] for q in j.tolist()]
             if near.all() and same_models and len(set(j.tolist())) == len(j):
+                meas, use = self._usable(r, alive)
                 same = len(j) == len(prev.p_n) and bool(np.all(j == np.arange(len(j))))
                 if same and prev.jac is not None and prev.jac_p is not None:
                     drift = float(np.min(np.sum(prev.p_n * prev.jac_p, axis=1)))
                     if prev.jac_age < s.chord_frames and drift > math.cos(math.radians(0.5)):
-                        fin = np.isfinite(r)
-                        meas = np.where(fin, r, 0.0)
-                        use = fin & alive[:, None] & (np.abs(meas) < s.clip)
                         fit = self._chord(meas, use, prev, mods)
-                if fit is None:
-                    fit = self.fit(
-                        r, alive, prev.p_n[j], mods, prev.heading[j], prev.gap[j], s.warm_iter
-                    )
+                if fit is None:  # a warm start: the previous fit's rotations and gaps
+                    R0 = _rot(prev)[j]
+                    fit = self._lm(meas, use, R0, prev.gap[j], mods, s.warm_iter)
         if fit is None:
             fit = self.fit(r, alive, det.p_n, mods)
         fit.ok = self.accept(fit, det.p_n)
         self.last = fit
         self._prev = _subset(fit, fit.ok) if fit.ok.any() else None
-        self._prev_models = [id(m) for m, ok in zip(mods, fit.ok, strict=True) if ok]
+        self._prev_models = [id(m) for m, ok in zip(mods, fit.ok.tolist(), strict=True) if ok]
         p = np.where(fit.ok[:, None], fit.p_n, det.p_n)
         return Detections(p, det.score, det.triangle)
 
@@ -616,6 +607,8 @@ class Refiner:
 def _subset(fit: Fit, sel: B64) -> Fit:
     if sel.all():
         return fit
-    return Fit(
+    out = Fit(
         fit.p_n[sel], fit.heading[sel], fit.gap[sel], fit.background, fit.rms_near[sel], fit.cost, 0
     )
+    out.R = fit.R[sel] if fit.R is not None else None
+    return out

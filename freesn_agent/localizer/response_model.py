@@ -12,7 +12,8 @@ three coordinates are all there is.
 Lookup: bilinear in (θ, φ), cubic Hermite in the gap (central-difference slopes on the
 non-uniform gap nodes) — the interpolation of ``ResponseTable.lookup``, so a table exported
 unchanged gives the same numbers (``tests/test_localizer_refine.py``) — written as one gather of
-the 16 corner values per point.
+the 16 corner values per point.  The refinement's inner loop (field and Jacobian, the start
+grid) runs the same interpolant on a re-laid-out copy of the table (:mod:`.fit_kernel`).
 
 **Compact form** (``fold = True``): the nominal array (2 × 4 magnets, the middle four against the
 outer four, symmetric in x and y) has a field mirror-symmetric in both vehicle axes —
@@ -46,12 +47,6 @@ from ..errors import ConfigError
 
 F64 = NDArray[np.float64]
 FORMAT = "freesn-response-v1"
-
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-#: ``[x]×`` = ``x @ _SKEW`` reshaped to 3 × 3: ``[x]×_ij = −ε_ijk x_k``
-_SKEW = -np.transpose(_EPS, (2, 0, 1)).reshape(3, 9)
 
 
 @dataclass
@@ -178,30 +173,6 @@ class ResponseModel:
         idx4 += (it * self.n_phi + ip)[..., None]
         return z, it, ft, fp, idx4
 
-    def slices(self, gaps: tuple[float, ...]) -> NDArray[np.float32]:
-        """The table at fixed gaps ``(len(gaps), n_theta · n_phi, 3)`` (T): the gap interpolation
-        done once (cached), for many lookups at those gaps (the refinement's start grid)."""
-        key = tuple(float(g) for g in gaps)
-        cache: dict[tuple[float, ...], NDArray[np.float32]] = self.__dict__.setdefault(
-            "_slices", {}
-        )
-        if key not in cache:
-            gi, w = self._gap_weights(np.asarray(key, dtype=np.float64), False)
-            per = self._flat.reshape(self.n_gap, -1, 3)
-            cache[key] = np.einsum("gk,gkpc->gpc", w[:, 0], per[gi]).astype(np.float32)
-        return cache[key]
-
-    def lookup_slices(self, v: F64, k: NDArray[np.int64], gaps: tuple[float, ...]) -> F64:
-        """Field ``(n, s, 3)`` (T, array frame) at directions ``v (n, s, 3)``, row i at the gap
-        ``gaps[k[i]]`` (:meth:`slices`; bilinear in θ, φ as :meth:`lookup`)."""
-        _, _, ft, fp, idx4 = self._cells(v)
-        sl = self.slices(gaps)  # (gaps, cells, 3)
-        flat = (k[:, None, None] * sl.shape[1] + idx4).ravel()
-        vals = sl.reshape(-1, 3).take(flat, axis=0).reshape(*idx4.shape, 3)  # (n, s, 4, 3)
-        w = (self._wt0 + ft[..., None] * self._wt1) * (self._wp0 + fp[..., None] * self._wp1)
-        out: F64 = np.matmul(w[..., None, :], vals)[..., 0, :]
-        return out
-
     def _eval(self, v: F64, gap: F64, grad: bool) -> tuple[F64, ...]:
         """At directions ``v (n, s, 3)`` with one gap per row ``gap (n,)``: the field ``B (n, s,
         3)``; with ``grad`` also ``∂B/∂θ``, ``∂B/∂φ / sin θ``, ``e_θ``, ``e_φ`` (each ``(n, s,
@@ -236,60 +207,6 @@ class ResponseModel:
         e_p[..., 1] = v[..., 0] / st
         e_p[..., 2] = 0.0
         return B, Bt, Bp, e_t, e_p, Bg
-
-    def field_jacobian(self, v: F64, gap: F64, gap_unit: float = 1.0) -> F64:
-        """Field and Jacobian at once, for Levenberg–Marquardt (:mod:`.refine`): ``(n, s, 3, 5)``
-        at unit directions ``v (n, s, 3)`` (array frame) with one gap per row ``gap (n,)`` (m);
-        row c is component c (array frame, T), the columns are ``∂B/∂ω_x, ∂B/∂ω_y, ∂B/∂ω_z``
-        (rad; the array frame turned by ``R ← R Exp(ω)``, the sensor fixed), ``∂B/∂gap`` (per
-        ``gap_unit`` m) and ``B``.
-
-        The interpolant of :meth:`_eval` (same cells, same weights) written for the fit's inner
-        loop: one gather, one gap product, one corner product, one tangent product.  With
-        ``dB/dv = B_θ e_θᵀ + B_φ' e_φᵀ`` (``B_φ' = ∂B/∂φ / sin θ``) and ``e_θᵀ[v]× = −e_φᵀ``,
-        ``e_φᵀ[v]× = e_θᵀ``:  ``∂B/∂ω = −[B]× + B_φ' e_θᵀ − B_θ e_φᵀ``."""
-        n, ns = v.shape[:2]
-        x, y = v[..., 0], v[..., 1]
-        z, it, ft, fp, idx4 = self._cells(v)
-        gi, wg = self._gap_weights(gap, True)
-        idx = idx4[:, :, None, :] + (gi * (self.n_theta * self.n_phi))[:, None, :, None]
-        # (n, s, gap node, corner × xyz); take: a fancy index on 2-D costs 10× here
-        vals = self._flat.take(idx.ravel(), axis=0).reshape(n, ns, 4, 12)
-        C = np.matmul(wg[:, None], vals).reshape(n, ns, 8, 3)  # (value | d/dgap) × corner
-        # corner weights (n, s, 4 [B, B_θ, B_φ', B_gap], 8 [value corners | d/dgap corners])
-        wt = self._wt0 + ft[..., None] * self._wt1
-        wp = self._wp0 + fp[..., None] * self._wp1
-        st = np.sqrt(np.maximum(1.0 - z * z, 1e-12))
-        inv_st = 1.0 / st
-        W = np.zeros((n, ns, 4, 8))
-        W[..., 0, :4] = W[..., 3, 4:] = wt * wp
-        W[..., 1, :4] = (self._wt1 * self._inv_dth.take(it)[..., None]) * wp
-        W[..., 2, :4] = wt * (self._wp1 * self._inv_dphi) * inv_st[..., None]
-        O = np.matmul(W, C)  # (n, s, 4, 3): rows B, B_θ, B_φ', B_gap
-        # tangent map E (n, s, 4, 5): out[c, k] = Σ_r O[r, c] E[r, k]
-        E = self._tangent_template(n, ns, gap_unit)
-        E[..., 1, 0] = y * inv_st  # −e_φ
-        E[..., 1, 1] = -x * inv_st
-        zs = z * inv_st
-        E[..., 2, 0] = x * zs  # e_θ
-        E[..., 2, 1] = y * zs
-        E[..., 2, 2] = -st
-        out: F64 = np.matmul(np.swapaxes(O, -1, -2), E)
-        out[..., :3] -= (O[..., 0, :] @ _SKEW).reshape(n, ns, 3, 3)  # −[B]×
-        return out
-
-    def _tangent_template(self, n: int, ns: int, gap_unit: float) -> F64:
-        """A fresh ``(n, ns, 4, 5)`` tangent map of :meth:`field_jacobian` with its constant
-        entries set (B → column 4, B_gap → column 3); the templates are cached."""
-        cache: dict[tuple[int, int, float], F64] = self.__dict__.setdefault("_tangent", {})
-        key = (n, ns, gap_unit)
-        if key not in cache:
-            E = np.zeros((n, ns, 4, 5))
-            E[..., 0, 4] = 1.0
-            E[..., 3, 3] = gap_unit
-            cache[key] = E
-        out: F64 = cache[key].copy()
-        return out
 
     def lookup(self, v: F64, gap: F64) -> F64:
         """Field ``(N, 3)`` (T, array frame) at unit directions ``v (N, 3)`` (array frame) and

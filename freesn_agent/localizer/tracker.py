@@ -188,7 +188,7 @@ class Tracker:
             s = np.ones(len(p)) if score is None else np.asarray(score, dtype=np.float64)
         if s.shape != (len(p),):
             raise ConfigError(f"score must have shape ({len(p)},), got {s.shape}")
-        if not np.all(np.isfinite(p)):
+        if not np.isfinite(p).all():
             raise ConfigError("p_n must be finite")
         now = float(now_s)
         if self._last_now is not None and now < self._last_now:
@@ -212,12 +212,13 @@ class Tracker:
             # an occluded track re-emerges next to where it hid
             cap = np.where(hidden, self.occlusion_angle + 2 * self.gate_margin, np.inf)
             gate = np.minimum(self.max_angular_speed * age + self.gate_margin, cap)
-            ang = np.arccos(np.clip(pred @ p.T, -1.0, 1.0))  # (tracks, detections)
+            # clip as min(max()): the same values, without np.clip's dispatch (~2 µs)
+            ang = np.arccos(np.minimum(np.maximum(pred @ p.T, -1.0), 1.0))  # (tracks, dets)
             gated = ang <= gate[:, None]
             if gated.sum(axis=0).max() <= 1 and gated.sum(axis=1).max() <= 1:
                 # no track or detection with two candidates (the usual frame): every gated pair
                 # is in the minimum-total-angle assignment, so it needs no Hungarian step
-                rows, cols = np.nonzero(gated)
+                rows, cols = gated.nonzero()
             else:
                 big = 1e6
                 cost = np.where(gated, ang, big)
@@ -234,8 +235,8 @@ class Tracker:
             dtr = np.where(hidden[rows], 0.0, age[rows])
             spin = n > 1e-12
             use = spin & (dtr > 0)
-            unit = np.divide(ax, n[:, None], out=np.zeros_like(ax), where=use[:, None])
-            omegas = unit * np.divide(turn, dtr, out=np.zeros_like(n), where=use)[:, None]
+            unit = np.divide(ax, n[:, None], out=np.zeros(ax.shape), where=use[:, None])
+            omegas = unit * np.divide(turn, dtr, out=np.zeros(n.shape), where=use)[:, None]
             moved = zip(
                 rows.tolist(), cols.tolist(), (dtr > 0).tolist(), spin.tolist(), strict=True
             )
@@ -254,8 +255,8 @@ class Tracker:
         # hidden by a neighbour that was there while it was still seen (a track that opened
         # where this one was lost is this array found again: vanish and re-link, node.py)
         if self.occlusion_angle > 0.0 and matched.any() and not matched.all():
-            seen = [trs[k] for k in np.flatnonzero(matched)]
-            lost = [trs[k] for k in np.flatnonzero(~matched)]
+            seen = [trs[k] for k in matched.nonzero()[0]]
+            lost = [trs[k] for k in (~matched).nonzero()[0]]
             s_p = np.array([o.p_n for o in seen])
             s_first = np.array([o.first_seen for o in seen])
             l_p = np.array([tr.p_n for tr in lost])
@@ -264,11 +265,11 @@ class Tracker:
                 (l_p @ s_p.T >= math.cos(self.occlusion_angle))
                 & (s_first[None, :] < l_last[:, None])
             ).any(axis=1)
-            for tr in (lost[k] for k in np.flatnonzero(near)):
+            for tr in (lost[k] for k in near.nonzero()[0]):
                 if not tr.occluded:
                     tr.occluded, tr.omega = True, np.zeros(3)
                 tr.covered = now
-        matched_trk = {ids[k] for k in np.flatnonzero(matched)}
+        matched_trk = {ids[k] for k in matched.nonzero()[0]}
 
         def gone(tr: Track) -> bool:
             if not tr.occluded:

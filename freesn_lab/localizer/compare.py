@@ -14,6 +14,12 @@ Rule (:func:`decide`): the candidate ships only if it is no worse nominally — 
 :data:`RMS_TOL_DEG` and F1 within :data:`F1_TOL` of the shipped model at 1, 5 and 12 arrays —
 and better under the model errors: a lower summed RMS over :data:`MODEL_ERRORS` with no
 condition's F1 lower by more than :data:`F1_TOL`.
+
+``--hybrid`` also runs the hybrid (network + refinement + residual search, whose count of
+arrays at 12 depends on the network's) for both models on the same frames — ``freesn eval
+localizer``'s cases and robustness suite, self-calibrated rows included, without table-LM,
+oracle and CRLB (:func:`compare_hybrid`) — and checks the issue's targets on both
+(:mod:`.targets`).
 """
 
 from __future__ import annotations
@@ -66,7 +72,10 @@ def compare(
     log: Any = None,
 ) -> dict[str, Any]:
     """Metrics of both models per case and condition (module docstring) and :func:`decide`."""
-    models = {"shipped": Localizer.load(shipped, threads=1), "candidate": Localizer.load(candidate)}
+    models = {
+        "shipped": Localizer.load(shipped, threads=1),
+        "candidate": Localizer.load(candidate, threads=1),
+    }
     out: dict[str, Any] = {"cases": {}, "robustness": {}}
     for ci, n in enumerate(arrays):
         for dead in (False, True):
@@ -82,6 +91,40 @@ def compare(
         if log is not None:
             log(json.dumps({cond.name: out["robustness"][cond.name]}))
     out["decision"] = decide(out)
+    return out
+
+
+def compare_hybrid(
+    candidate: str,
+    shipped: str | None = None,
+    samples: int = 300,
+    robust_samples: int = 300,
+    arrays: tuple[int, ...] = ARRAY_COUNTS,
+    selfcal: bool = True,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Network and hybrids of both models on the evaluation's frames (:func:`.evaluate.evaluate`
+    with no table-LM, oracle or CRLB), as :func:`.evaluate.summary`, and :func:`.targets.check`
+    on each."""
+    from . import targets
+    from .evaluate import evaluate, summary
+
+    out: dict[str, Any] = {}
+    for name, model in (("shipped", shipped), ("candidate", candidate)):
+        res = evaluate(
+            model,
+            samples,
+            0,
+            0,
+            arrays,
+            robust_samples,
+            log=log,
+            selfcal=selfcal,
+            robust_baseline_frames=0,
+        )
+        summ = summary(res, f"compare_hybrid({model or 'shipped'})")
+        checks = targets.check(summ)
+        out[name] = {**summ, "targets_failed": targets.failures(checks), "targets": checks}
     return out
 
 
@@ -122,12 +165,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--samples", type=int, default=300)
     p.add_argument("--robust-samples", type=int, default=300)
     p.add_argument("--out", default=None, help="write the JSON result here too")
+    p.add_argument(
+        "--hybrid",
+        action="store_true",
+        help="also the hybrid of both models and the issue's targets (compare_hybrid)",
+    )
+    p.add_argument("--no-selfcal", action="store_true", help="--hybrid without self-calibration")
     a = p.parse_args(argv)
 
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
     res = compare(a.candidate, a.shipped, a.samples, a.robust_samples, log=log)
+    if a.hybrid:
+        res["hybrid"] = compare_hybrid(
+            a.candidate,
+            a.shipped,
+            a.samples,
+            a.robust_samples,
+            selfcal=not a.no_selfcal,
+            log=log,
+        )
     text = json.dumps(res, indent=2)
     if a.out:
         with open(a.out, "w", encoding="utf-8") as fh:

@@ -88,6 +88,37 @@ def draw_positions(
     return out
 
 
+def icosahedral_positions(
+    rng: np.random.Generator, counts: NDArray[np.int64], max_arrays: int, jitter_deg: float = 3.0
+) -> F64:
+    """``(M, A, 3)`` positions (NaN padded): ``counts[i]`` ≤ 12 distinct vertices of a randomly
+    rotated icosahedron, each moved by ≤ ``jitter_deg`` in a random tangent direction.
+
+    Random sequential addition (:func:`draw_positions`) jams near the 55° packing limit with 10
+    or more arrays; icosahedron vertices are 63.4° apart, so a 3° jitter keeps any two ≥ 57°
+    apart.  The same draw as the evaluation's 10–12-array cases (``evaluate.case_data``).
+    """
+    from freesn_agent.quat import random as random_quat
+
+    if np.any(counts > 12):
+        raise ConfigError("icosahedral placement holds at most 12 arrays")
+    m = len(counts)
+    out = np.full((m, max_arrays, 3), np.nan)
+    ico = grid().sites[:12]  # the grid's first 12 sites are the icosahedron's vertices
+    R = to_matrix(random_quat(m, rng))
+    for i in range(m):
+        n = int(counts[i])
+        v = ico[rng.permutation(12)[:n]] @ R[i].T
+        j = rng.normal(0.0, 1.0, v.shape)
+        j -= np.sum(j * v, axis=1, keepdims=True) * v  # tangent to the sphere at v
+        j *= (
+            math.radians(jitter_deg) * rng.random((n, 1)) / np.linalg.norm(j, axis=1, keepdims=True)
+        )
+        v = v + j
+        out[i, :n] = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return out
+
+
 def _parse_counts(n_arrays: int | tuple[int, int]) -> tuple[int, int]:
     if isinstance(n_arrays, int | np.integer):
         lo = hi = int(n_arrays)
@@ -121,6 +152,7 @@ def generate(
     table_fn: Callable[..., ResponseTable] | None = None,
     residual_offset_T: float = 0.0,
     residual_share: float = 1.0,
+    placement: str = "random",
 ) -> LocalizerData:
     """Simulate ``n_samples`` localizer samples (module docstring); returns :class:`LocalizerData`.
 
@@ -137,7 +169,9 @@ def generate(
     shifted and tilted arrays).  ``residual_offset_T`` (default 0: none): a share
     ``residual_share`` of the samples gets a constant field disturbance at every sensor, random
     direction per sensor, magnitude uniform in ``[0, residual_offset_T]`` per sample — the offset
-    left after calibration (magnetised steel, offset drift; :mod:`.randomise`).  The result
+    left after calibration (magnetised steel, offset drift; :mod:`.randomise`).  ``placement``:
+    ``"random"`` (random sequential addition ``min_separation_deg`` apart) or ``"icosahedral"``
+    (:func:`icosahedral_positions`, for 6–12 arrays; ``min_separation_deg`` unused).  The result
     records the connector side and node of every sample and depends only on the arguments
     (byte-identical files for equal arguments).
     """
@@ -161,6 +195,8 @@ def generate(
         raise ConfigError(f"n_nodes must be ≥ 1, got {n_nodes}")
     if residual_offset_T < 0.0 or not 0.0 <= residual_share <= 1.0:
         raise ConfigError("residual_offset_T must be ≥ 0 and residual_share in [0, 1]")
+    if placement not in ("random", "icosahedral"):
+        raise ConfigError(f"placement must be 'random' or 'icosahedral', got {placement!r}")
     if shell is True:
         shell_model: ShellModel | None = ShellModel(spec=spec)
     elif shell is False:
@@ -175,7 +211,10 @@ def generate(
     m = int(n_samples)
     # ---- ground truth draws (all vectorised, fixed order) ----
     counts = r_pose.integers(lo, hi + 1, m) if hi > lo else np.full(m, lo, dtype=np.int64)
-    p_n = draw_positions(r_pose, counts, math.radians(min_separation_deg), hi)
+    if placement == "icosahedral":
+        p_n = icosahedral_positions(r_pose, counts, hi)
+    else:
+        p_n = draw_positions(r_pose, counts, math.radians(min_separation_deg), hi)
     heading = r_pose.uniform(-math.pi, math.pi, (m, hi))
     height = r_pose.uniform(hr[0], hr[1], (m, hi))
     if len(struts) >= hi:
@@ -282,6 +321,7 @@ def generate(
         "strut_ids": struts,
         "variation_seed": int(variation_seed),
         "min_separation_deg": float(min_separation_deg),
+        "placement": placement,
         "height_range_m": [float(hr[0]), float(hr[1])],
         "dead_sensors": int(dead_sensors),
         "stuck_sensors": int(stuck_sensors),

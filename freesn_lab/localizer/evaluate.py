@@ -313,9 +313,13 @@ def evaluate(
     log: Any = None,
     traces: dict[str, Any] | None = None,
     selfcal: bool = True,
+    robust_baseline_frames: int | None = None,
 ) -> dict[str, Any]:
     """All cases and the robustness suite (module docstring).  ``traces`` (filled if given):
-    per case name, the network's matched true positions and errors (:meth:`Evaluator.run`)."""
+    per case name, the network's matched true positions and errors (:meth:`Evaluator.run`).
+    ``robust_baseline_frames``: table-LM and oracle frames per robustness row (default: all
+    ``robust_samples``; 0 runs only the network and the hybrids, as :mod:`.compare` does)."""
+    nb_robust = robust_samples if robust_baseline_frames is None else robust_baseline_frames
     ev = Evaluator(model)
     out: dict[str, Any] = {
         "settings": {
@@ -362,7 +366,7 @@ def evaluate(
             row = {
                 "condition": cond.name,
                 "samples": len(d),
-                **ev.run(d, robust_samples, 0),
+                **ev.run(d, nb_robust, 0),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
             out["robustness"].append(row)
@@ -370,7 +374,7 @@ def evaluate(
                 log(json.dumps(row))
             prog.advance()
             if selfcal and cond.name in SELFCAL:
-                row = selfcal_row(ev, cond, d, seed + 500 + j, robust_samples)
+                row = selfcal_row(ev, cond, d, seed + 500 + j, nb_robust)
                 out["robustness"].append(row)
                 if log is not None:
                     log(json.dumps(row))

@@ -339,9 +339,10 @@ def _loss(
     mu_t: torch.Tensor,
     w_coord: torch.Tensor,
     cfg: TrainConfig,
+    weight: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Eq. 6 with 1^mag = (Ĉ = 1), 1^nomag = (Ĉ = 0); the border band (Ĉ = −1) gets only the
-    coordinate term (``w_coord``)."""
+    coordinate term (``w_coord``).  ``weight (B,)``: per-sample loss weight (default 1)."""
     c_logit, mu = net.logits(x)
     c = torch.sigmoid(c_logit)
     mag = (c_t > 0.5).to(c.dtype)
@@ -353,7 +354,8 @@ def _loss(
     else:
         obj = (mag * nn.functional.softplus(-c_logit)).sum(-1)  # −log C
         noobj = (nomag * nn.functional.softplus(c_logit)).sum(-1)  # −log(1 − C)
-    return (cfg.lambda_coord * coord + obj + cfg.lambda_nomag * noobj).mean()  # Eq. 6
+    per_sample = cfg.lambda_coord * coord + obj + cfg.lambda_nomag * noobj  # Eq. 6
+    return (per_sample if weight is None else weight * per_sample).mean()
 
 
 # ---------------------------------------------------------------------------------- metrics
@@ -460,13 +462,16 @@ def train(
     cfg: TrainConfig,
     log: Any = None,
     select: LocalizerData | None = None,
+    sample_weight: NDArray[np.floating] | None = None,
 ) -> TrainResult:
     """Train on ``data`` (shuffled, ``val_fraction`` held out); deterministic for a seed.
 
     ``cfg.init``: start from that ONNX model's weights and keep its normalisation (fine-tuning).
     ``select``: the held-out selection set (:func:`.randomise.selection_data`); scored after
     every epoch (RMS° + ``cfg.select_score_f1_weight`` × (1 − F1)) and the best epoch's weights
-    are returned instead of the last.
+    are returned instead of the last.  ``sample_weight (M,)``: per-sample weight of the loss
+    (e.g. nominal frames 1, randomised ones lower, so that the nominal loss stays dominant),
+    rescaled to mean 1 over the training samples; default 1.
     """
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads)
@@ -477,6 +482,13 @@ def train(
     n_val = max(1, round(cfg.val_fraction * m)) if m > 1 else 0
     val_idx, tr_idx = np.sort(perm[:n_val]), perm[n_val:]
     tr, va = data.subset(tr_idx), data.subset(val_idx)
+    w_all: torch.Tensor | None = None
+    if sample_weight is not None:
+        sw = np.asarray(sample_weight, dtype=np.float64)
+        if sw.shape != (m,) or not np.all(np.isfinite(sw)) or np.any(sw < 0) or sw.sum() <= 0:
+            raise ValueError(f"sample_weight must be ({m},), finite, ≥ 0, not all 0")
+        sw = sw[tr_idx] / max(float(sw[tr_idx].mean()), 1e-12)
+        w_all = torch.tensor(sw, dtype=torch.float32)
 
     if cfg.init:
         from freesn_agent.localizer.model import read_metadata
@@ -524,7 +536,8 @@ def train(
             r = r_all[idx]
             alive = _dead_masks(r, fin_all[idx], cfg.p_dead, gen)
             x = feat(r, alive)
-            loss = _loss(net, x, c_all[idx], mu_all[idx], wc_all[idx], cfg)
+            w = None if w_all is None else w_all[idx]
+            loss = _loss(net, x, c_all[idx], mu_all[idx], wc_all[idx], cfg, w)
             opt.zero_grad()
             loss.backward()  # type: ignore[no-untyped-call]
             opt.step()

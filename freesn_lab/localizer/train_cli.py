@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from freesn_agent.errors import ConfigError
 
 #: strut ids whose manufacturing variation the shipped model is trained on
@@ -68,6 +70,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "LOCALIZER_TRAINING.md; 0 = nominal physics only)",
     )
     p.add_argument(
+        "--dense-share",
+        type=float,
+        default=0.0,
+        help="share of the nominal samples with 6-12 arrays, icosahedral placement (as the "
+        "evaluation's 12-array case; 0 = none, as the shipped model)",
+    )
+    p.add_argument(
+        "--randomised-weight",
+        type=float,
+        default=1.0,
+        help="loss weight of a randomised sample relative to a nominal one (1 = equal)",
+    )
+    p.add_argument(
         "--worlds", type=int, default=16, help="randomised worlds (one strut, two tables each)"
     )
     p.add_argument(
@@ -88,16 +103,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def simulate(
-    samples: int, seed: int, multi_share: float = 0.0, randomise: float = 0.0, worlds: int = 16
+    samples: int,
+    seed: int,
+    multi_share: float = 0.0,
+    randomise: float = 0.0,
+    worlds: int = 16,
+    dense_share: float = 0.0,
 ) -> Any:
     """Training data from the simulator: ``samples`` frames, strut ids :data:`TRAIN_STRUTS`; a
     share ``randomise`` of them from ``worlds`` domain-randomised worlds (:mod:`.randomise`), one
-    training strut each in turn (two response tables per world)."""
+    training strut each in turn (two response tables per world).  Of the nominal frames a share
+    ``dense_share`` holds 6–12 arrays (icosahedral placement, seed + 4), the rest split by
+    ``multi_share`` as before.  The randomised frames come last (:func:`randomised_mask`)."""
     from .dataset import generate
     from .randomise import concat_padded, generate_randomised
 
     n_dr = round(samples * randomise)
-    n_nom = samples - n_dr
+    n_dense = round((samples - n_dr) * dense_share)
+    n_nom = samples - n_dr - n_dense
     n_multi = round(n_nom * multi_share)
     kw: dict[str, Any] = {
         "strut_ids": TRAIN_STRUTS,
@@ -112,6 +135,10 @@ def simulate(
             n = n_multi // 3 + (1 if j < n_multi % 3 else 0)
             if n:
                 parts.append(generate(n, n_arrays=k, seed=seed + 1 + j, **kw))
+    if n_dense:
+        parts.append(
+            generate(n_dense, n_arrays=(6, 12), seed=seed + 4, placement="icosahedral", **kw)
+        )
     if n_dr:
         parts.append(
             generate_randomised(
@@ -126,7 +153,19 @@ def simulate(
         )
     if len(parts) == 1 and not n_dr:
         return parts[0]
-    return concat_padded(parts, {"parts": [p.meta for p in parts]})
+    return concat_padded(parts, {"parts": [p.meta for p in parts], "randomised_samples": n_dr})
+
+
+def randomised_mask(data: Any) -> Any:
+    """``(M,)`` bool: the samples of :func:`simulate`'s result that come from randomised worlds
+    (the last ``meta["randomised_samples"]``)."""
+    import numpy as np
+
+    mask = np.zeros(len(data), dtype=bool)
+    n_dr = int(data.meta.get("randomised_samples", 0))
+    if n_dr:
+        mask[len(data) - n_dr :] = True
+    return mask
 
 
 def run(args: argparse.Namespace) -> int:
@@ -138,6 +177,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--multi-share must lie in [0, 1], got {args.multi_share}")
     if not 0.0 <= args.randomise <= 1.0:
         raise ConfigError(f"--randomise must lie in [0, 1], got {args.randomise}")
+    if not 0.0 <= args.dense_share <= 1.0:
+        raise ConfigError(f"--dense-share must lie in [0, 1], got {args.dense_share}")
+    if args.randomised_weight <= 0.0:
+        raise ConfigError(f"--randomised-weight must be > 0, got {args.randomised_weight}")
     if args.worlds < 1 or args.select_samples < 0:
         raise ConfigError("--worlds must be >= 1 and --select-samples >= 0")
     if args.init is not None and not Path(args.init).is_file():
@@ -159,7 +202,14 @@ def run(args: argparse.Namespace) -> int:
             "file_meta": data.meta,
         }
     else:
-        data = simulate(args.samples, args.seed, args.multi_share, args.randomise, args.worlds)
+        data = simulate(
+            args.samples,
+            args.seed,
+            args.multi_share,
+            args.randomise,
+            args.worlds,
+            args.dense_share,
+        )
         dataset = {
             "source": "freesn_lab.localizer.dataset.generate",
             "samples": len(data),
@@ -169,6 +219,8 @@ def run(args: argparse.Namespace) -> int:
             "n_nodes": TRAIN_NODES,
             "seed": args.seed,
             "randomised_share": args.randomise,
+            "dense_share": args.dense_share,
+            "randomised_weight": args.randomised_weight,
             "generator_meta": data.meta,
         }
         if args.randomise:
@@ -196,11 +248,20 @@ def run(args: argparse.Namespace) -> int:
         init=args.init or "",
         **({"lr": args.lr} if args.lr is not None else {}),
     )
-    res = train(data, cfg, log=log, select=select)
+    weight = None
+    if args.data is None and args.randomised_weight != 1.0:
+        weight = np.where(randomised_mask(data), args.randomised_weight, 1.0)
+    res = train(data, cfg, log=log, select=select, sample_weight=weight)
     cmd = (
         f"freesn train localizer --samples {args.samples} --epochs {args.epochs} "
         f"--seed {args.seed} --width {args.width} --multi-share {args.multi_share}"
         + (f" --randomise {args.randomise} --worlds {args.worlds}" if args.randomise else "")
+        + (f" --dense-share {args.dense_share}" if args.dense_share else "")
+        + (
+            f" --randomised-weight {args.randomised_weight}"
+            if args.randomised_weight != 1.0
+            else ""
+        )
         + (f" --init {args.init}" if args.init else "")
         + (f" --lr {args.lr}" if args.lr is not None else "")
         + (f" --select-samples {args.select_samples}" if args.select_samples else "")

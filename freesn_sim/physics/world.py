@@ -33,6 +33,8 @@ from .params import DEFAULT_PARAMS, PhysicsParams
 
 F64 = NDArray[np.float64]
 
+_UPPER_SIGNS = np.array([-1.0, 1.0, 1.0, -1.0])
+
 
 class PhysicsWorld(WorldView):
     """MuJoCo world of FreeSN modules under gravity, started from the state of ``initial`` (a
@@ -132,6 +134,11 @@ class PhysicsWorld(WorldView):
             [st.strut_row[lay.connectors[ci][0]] for ci, _ in lay.slots], np.int64
         )
         self._rows_n = np.array([st.node_row[nid] for _, nid in lay.slots], np.int64)
+        # the state's connector objects, in layout order and in slot order (the world keeps
+        # them: commands and steps write their fields)
+        self._conns = [st.conn[key] for key in lay.connectors]
+        self._slot_conns = [self._conns[ci] for ci, _ in lay.slots]
+        self._slot_sigma = np.array([lay.connectors[ci][1].z_sign for ci, _ in lay.slots], float)
         upper = np.array([lay.connectors[ci][1] is Side.UPPER for ci, _ in lay.slots], bool)
         self._upper = upper
         self._flip = np.where(upper[:, None], [1.0, -1.0, -1.0], 1.0)[:, None, :]
@@ -158,20 +165,31 @@ class PhysicsWorld(WorldView):
         """``(n, 4)`` ``q_N_V`` of the attached connectors from MuJoCo's body frames (after
         :meth:`_read_pose`), slot order: ``q_N⁻¹ ⊗ q_S ⊗ q_S_V``."""
         xq, body = self.data.xquat, self.layout.body
-        q = quat.mul(xq[body[self._rows_n]] * [1.0, -1.0, -1.0, -1.0], xq[body[self._rows_s]])
+        a, b = xq[body[self._rows_n]].T, xq[body[self._rows_s]].T
+        # q_N* ⊗ q_S: quat.mul's Hamilton product written on the columns (no moveaxis/stack)
+        aw, ax, ay, az = a[0], -a[1], -a[2], -a[3]
+        bw, bx, by, bz = b
+        q = np.empty((len(self._rows_n), 4))
+        q[:, 0] = aw * bw - ax * bx - ay * by - az * bz
+        q[:, 1] = aw * bx + ax * bw + ay * bz - az * by
+        q[:, 2] = aw * by - ax * bz + ay * bw + az * bx
+        q[:, 3] = aw * bz + ax * by - ay * bx + az * bw
         # ⊗ (0, 1, 0, 0) for the upper side (Q_S_VU): (w, x, y, z) -> (−x, w, z, −y)
-        up = q[:, [1, 0, 3, 2]] * [-1.0, 1.0, 1.0, -1.0]
+        up = q[:, [1, 0, 3, 2]] * _UPPER_SIGNS
         out: F64 = np.where(self._upper[:, None], up, q)
         out /= np.linalg.norm(out, axis=1, keepdims=True)
         return out
+
+    def _slot_heights(self) -> F64:
+        """``(n,)`` m: the attached connectors' magnet heights (slot order)."""
+        return np.array([c.height for c in self._slot_conns], float)
 
     def _refresh_limits(self) -> None:
         """Force limits of every attached connector from its magnet height and joint load."""
         ci = self._slot_ci
         if not len(ci):
             return
-        st, lay = self._state, self.layout
-        h = np.array([st.conn[lay.connectors[i]].height for i in ci])
+        h = self._slot_heights()
         normal = drive.normal_force(h, self._compression[ci], self.params)
         lim, fric = drive.force_limits(normal, h < 0.0, self.params, self.spec)
         self._limit[ci], self._fric[ci] = lim, fric
@@ -308,11 +326,9 @@ class PhysicsWorld(WorldView):
         """Lifters towards their commands at Table I's speed; the joint sites of attached
         connectors follow their reach (``l`` grows as the magnets protrude, Sec. II-A) and
         captured ones are pulled onto it.  Returns ``(connector index, old height)``."""
-        st, lay = self._state, self.layout
-        dh = st.spec.lifter_speed * dt
+        dh = self._state.spec.lifter_speed * dt
         moved = []
-        for ci, key in enumerate(lay.connectors):
-            c = st.conn[key]
+        for ci, c in enumerate(self._conns):
             if c.height_cmd != c.height:
                 moved.append((ci, c.height))
                 c.height += min(max(c.height_cmd - c.height, -dh), dh)
@@ -321,11 +337,10 @@ class PhysicsWorld(WorldView):
 
     def _site_goals(self) -> F64:
         """``(n, 3)`` m: the nominal joint-site places ``(0, 0, −σ l(h))`` in S (slot order)."""
-        st, lay = self._state, self.layout
         out = np.zeros((len(self._slot_ci), 3))
-        for a, ci in enumerate(self._slot_ci):
-            sid, side = lay.connectors[ci]
-            out[a, 2] = -side.z_sign * st.spec.strut_reach_at(st.conn[(sid, side)].height)
+        # spec.strut_reach_at(h) = l + max(0, −h), for every slot at once
+        reach = self._state.spec.strut_reach + np.maximum(0.0, -self._slot_heights())
+        out[:, 2] = -self._slot_sigma * reach
         return out
 
     def _pull_sites(self, step: float) -> None:
@@ -348,10 +363,11 @@ class PhysicsWorld(WorldView):
         ci = self._slot_ci
         if not len(ci):
             return
-        st, d, lay = self._state, self.data, self.layout
-        conns = [st.conn[lay.connectors[i]] for i in ci]
+        d, conns = self.data, self._slot_conns
         on_shell = np.array([c.height >= 0.0 for c in conns])
         u = np.array([c.wheel_cmd for c in conns]) * on_shell[:, None]
+        if np.array_equal(u, self._ctrl[ci]):
+            return  # no change: no lead, the controls hold
         wheels = self._acts[:, :2]
         d.act[wheels] += drive.lead(u - self._ctrl[ci], self.params)
         d.ctrl[wheels] = u
@@ -377,6 +393,8 @@ class PhysicsWorld(WorldView):
     def _stall_lifters(self, moved: list[tuple[int, float]], viol: F64) -> list[tuple[int, Side]]:
         """Lifters that lengthened an attached strut whose joint the structure could not follow
         (violation above ``params.lifter_stall_violation``) go back: they stalled."""
+        if not moved:
+            return []
         lay, st = self.layout, self._state
         strain = {int(ci): float(v) for ci, v in zip(self._slot_ci, viol, strict=True)}
         out = []
@@ -402,15 +420,17 @@ class PhysicsWorld(WorldView):
         ci, acts = self._slot_ci, self._acts
         rolled = body_to_wheel(rho[:, 1:], spec)  # Eq. 26
         saturated = np.abs(d.actuator_force[acts[:, :2]]) >= self._limit[ci, :2] * (1.0 - 1e-6)
-        conns = [st.conn[lay.connectors[i]] for i in ci]
-        heights = np.array([c.height for c in conns])
+        conns = self._slot_conns
+        heights = self._slot_heights()
         cmd = np.array([c.wheel_cmd for c in conns])
         turned = drive.wheel_turn(rolled, cmd, saturated, self._fric[ci], heights < 0.0, dt)
         lateral = spec.node_radius * rho[:, 0]
-        for a, c in enumerate(conns):
-            c.wheel_angle = c.wheel_angle + turned[a]
-            c.wheel_slip = c.wheel_slip + turned[a] - rolled[a]
-            c.lateral_slip += float(lateral[a])
+        # new (n, 2) arrays each step, one row per connector (a row is never written again)
+        angle = np.array([c.wheel_angle for c in conns]) + turned
+        slip = np.array([c.wheel_slip for c in conns]) + turned - rolled
+        for c, a, s_, lat in zip(conns, angle, slip, lateral.tolist(), strict=True):
+            c.wheel_angle, c.wheel_slip = a, s_
+            c.lateral_slip += lat
         ds = spec.wheel_radius * (turned - rolled)
         slip2 = float(np.sum(ds * ds) + 2.0 * np.sum(lateral * lateral))
         self._compression[ci] = self._joint_compression()
@@ -447,7 +467,14 @@ class PhysicsWorld(WorldView):
         nearest node within ``attach_distance`` (as the kinematic world)."""
         st, lay = self._state, self.layout
         events: list[str] = []
-        for ci in self._slot_ci:
+        ci_all = self._slot_ci
+        if len(ci_all):
+            # the connectors that may let go: the exact test below only for them (a margin
+            # covers np.exp against math.exp)
+            h = self._slot_heights()
+            normal = drive.normal_force(h, self._compression[ci_all], self.params)
+            ci_all = ci_all[(h >= st.detach_height - 1e-12) | (normal < 1e-6)]
+        for ci in ci_all:
             key = lay.connectors[ci]
             c = st.conn[key]
             nid = c.node

@@ -53,6 +53,10 @@ class MultiWorld:
         self.worlds = worlds
         self._node = {n: w for w in worlds for n in w.node_ids}
         self._strut = {s: w for w in worlds for s in w.strut_ids}
+        #: per (kind, ids): the copies' shares, ``(world, positions in ids, their ids)``
+        self._plans: dict[tuple[str, tuple[int, ...]], list[tuple[Any, Any, list[int]]]] = {}
+        #: per (kind, ids, copy): (truth token, the copy's values) of the last batched read
+        self._reads: dict[tuple[str, tuple[int, ...], int], tuple[Any, tuple[Any, Any]]] = {}
         for name in self._BY_NODE:
             setattr(self, name, self._dispatch(self._node, name))
         for name in self._BY_STRUT:
@@ -81,26 +85,59 @@ class MultiWorld:
         for w in self.worlds:
             w.step(dt)
 
-    def _groups(self, table: dict[int, Any], ids: list[int]) -> list[tuple[Any, list[int]]]:
-        """``(world, positions in ids)`` for each world holding some of ``ids``."""
-        by: dict[int, tuple[Any, list[int]]] = {}
-        for k, i in enumerate(ids):
-            w = table[i]
-            by.setdefault(id(w), (w, []))[1].append(k)
-        return list(by.values())
+    def truth_token(self, module_id: int) -> Any:
+        """The token of the copy holding module ``module_id`` (a node or a strut id:
+        :meth:`freesn_sim.world.World.truth_token`), or None for a world without tokens (the
+        physics world)."""
+        w = self._node.get(module_id) or self._strut[module_id]
+        tok = getattr(w, "truth_token", None)
+        return None if tok is None else tok(module_id)
+
+    def _plan(self, kind: str, ids: tuple[int, ...]) -> list[tuple[Any, Any, list[int]]]:
+        """``(world, positions in ids (array), ids there)`` for each copy holding some of
+        ``ids`` (cached per ``(kind, ids)``)."""
+        plan = self._plans.get((kind, ids))
+        if plan is None:
+            table = self._node if kind == "node" else self._strut
+            by: dict[int, tuple[Any, list[int]]] = {}
+            for k, i in enumerate(ids):
+                w = table[i]
+                by.setdefault(id(w), (w, []))[1].append(k)
+            plan = [(w, np.array(pos), [ids[k] for k in pos]) for w, pos in by.values()]
+            self._plans[(kind, ids)] = plan
+        return plan
+
+    def _read(self, kind: str, ids: list[int], read: Callable[[Any, list[int]], Any]) -> Any:
+        """``read(world, its ids)`` of every copy holding some of ``ids``, reusing a copy's last
+        values while its truth token (:meth:`truth_token`) is unchanged (a copy at rest):
+        ``[(positions, values)]``."""
+        key = tuple(ids)
+        out = []
+        for c, (w, pos, sub) in enumerate(self._plan(kind, key)):
+            tok_fn = getattr(w, "truth_token", None)
+            tok = None if tok_fn is None else tok_fn()
+            last = self._reads.get((kind, key, c))
+            if tok is not None and last is not None and last[0] == tok:
+                vals = last[1]
+            else:
+                vals = read(w, sub)
+                if tok is not None:
+                    self._reads[(kind, key, c)] = (tok, vals)
+            out.append((pos, vals))
+        return out
 
     def body_truth(self, kind: str, ids: list[int]) -> tuple[Any, Any]:
         """:meth:`freesn_sim.world.WorldView.body_truth` over the copies (same order)."""
         om, sf = np.zeros((len(ids), 3)), np.zeros((len(ids), 3))
-        for w, pos in self._groups(self._node if kind == "node" else self._strut, ids):
-            om[pos], sf[pos] = w.body_truth(kind, [ids[k] for k in pos])
+        for pos, (o, f) in self._read(kind, ids, lambda w, sub: w.body_truth(kind, sub)):
+            om[pos], sf[pos] = o, f
         return om, sf
 
     def strut_truth(self, ids: list[int]) -> tuple[Any, Any]:
         """:meth:`freesn_sim.world.WorldView.strut_truth` over the copies (same order)."""
         ang, h = np.zeros((len(ids), 2, 2)), np.zeros((len(ids), 2))
-        for w, pos in self._groups(self._strut, ids):
-            ang[pos], h[pos] = w.strut_truth([ids[k] for k in pos])
+        for pos, (a, hh) in self._read("strut+", ids, lambda w, sub: w.strut_truth(sub)):
+            ang[pos], h[pos] = a, hh
         return ang, h
 
 

@@ -70,6 +70,9 @@ class FieldTables:
         self.evaluations = 0  # model evaluations (memo misses)
         self.seconds = 0.0  # wall time spent building or loading connector tables, s
         self._memo: dict[int, tuple[bytes, F64]] = {}
+        #: per node: the world's truth token when its memo entry was last known current
+        self._memo_token: dict[int, Any] = {}
+        self.token_hits = 0  # memo hits decided by the truth token alone
         #: per node: (pose part of its state key, its array poses) of the last evaluation
         self._poses: dict[int, tuple[bytes, list[Any]]] = {}
 
@@ -122,14 +125,36 @@ class FieldTables:
         self._poses[node] = (pose, arrays)
         return list(arrays)
 
+    def _token(self, node: int) -> Any:
+        """The world's truth token for ``node`` (``World.truth_token``), None without one."""
+        fn = getattr(self.world, "truth_token", None)
+        return None if fn is None else fn(node)
+
     def _memo_hit(self, node: int) -> tuple[bytes, F64 | None, bytes, list[float]]:
-        """(key, memoised field or None, pose key, heights: :meth:`_pose_key`) for ``node``."""
+        """(key, memoised field or None, pose key, heights: :meth:`_pose_key`) for ``node``.
+
+        When the world's truth token is the one the node's memo entry was last checked at,
+        nothing the key is built from changed: the entry is returned without building the key
+        (``b""``, the memoised field, ``b""``, ``[]``)."""
+        hit = self._memo.get(node) if self.memo else None
+        tok = self._token(node) if self.memo else None
+        if hit is not None and tok is not None and self._memo_token.get(node) == tok:
+            self.token_hits += 1
+            return b"", hit[1].copy(), b"", []
         pose, heights = self._pose_key(node)
         if not self.memo:
             return b"", None, pose, heights
         key = pose + struct.pack(f"<{len(heights)}d", *heights)
-        hit = self._memo.get(node)
-        return key, (hit[1].copy() if hit is not None and hit[0] == key else None), pose, heights
+        if hit is not None and hit[0] == key:
+            self._memo_token[node] = tok
+            return key, hit[1].copy(), pose, heights
+        return key, None, pose, heights
+
+    def _store(self, node: int, key: bytes, b: F64) -> None:
+        """Memoise node ``node``'s field ``b`` under ``key`` and the world's token now."""
+        if self.memo:
+            self._memo[node] = (key, b.copy())
+            self._memo_token[node] = self._token(node)
 
     def field_n(self, node: int) -> F64:
         """True field (42, 3) T at node ``node``'s sensors, node frame."""
@@ -145,8 +170,7 @@ class FieldTables:
         if self.model.n_connectors != n0:  # a connector's tables were built or loaded
             self.seconds += time.perf_counter() - t0
         self.evaluations += 1
-        if self.memo:
-            self._memo[node] = (key, b.copy())
+        self._store(node, key, b)
         return b
 
     def field_many(self, nodes: list[int]) -> dict[int, F64]:
@@ -173,8 +197,7 @@ class FieldTables:
         self.evaluations += len(miss)
         for i, (n, _arrays, _R, key) in enumerate(miss):
             out[n] = b[i].copy()
-            if self.memo:
-                self._memo[n] = (key, b[i].copy())
+            self._store(n, key, b[i])
         return out
 
     def field_all(self) -> dict[int, F64]:

@@ -34,31 +34,44 @@ def identified_map(world: Any, core: Any) -> Topology:
 def module_pose_errors(world: Any, est: Any) -> dict[str, tuple[float, float]]:
     """Per module (``"n<id>"`` node, ``"s<id>"`` strut) the position (m) and orientation (rad)
     error of the fused poses ``est`` against the truth of ``world`` now, after aligning the
-    root frames (truth expressed in H_r: position of the root node, yaw of H_r)."""
+    root frames (truth expressed in H_r: position of the root node, yaw of H_r).
+
+    One batched evaluation per root (the quaternion kernels take ``(k, 4)`` arrays), the same
+    numbers as module by module."""
     from freesn_agent import quat
 
     out: dict[str, tuple[float, float]] = {}
     if est is None or not est.node_position:
         return out
     w = world
+    nodes, struts = set(w.node_ids), set(w.strut_ids)
     for root in est.roots:
+        names: list[str] = []
+        p_est, q_est, p_true, q_true = [], [], [], []
+        for n, p in est.node_position.items():
+            if est.node_root.get(n) == root and n in nodes:
+                names.append(f"n{n}")
+                p_est.append(p)
+                q_est.append(est.node_orientation[n])
+                p_true.append(w.node_position(n))
+                q_true.append(w.q_w_n(n))
+        for s, p in est.strut_position.items():
+            if est.strut_root.get(s) == root and s in struts:
+                names.append(f"s{s}")
+                p_est.append(p)
+                q_est.append(est.strut_orientation[s])
+                p_true.append(w.strut_position(s))
+                q_true.append(w.q_w_s(s))
+        if not names:
+            continue
         # truth expressed in H_r of the root node
         q_h_w = quat.conj(w.q_w_h(root))
         p0 = w.node_position(root)
-        for n, p in est.node_position.items():
-            if est.node_root.get(n) != root or n not in w.node_ids:
-                continue
-            dp = np.asarray(p) - quat.rotate(q_h_w, w.node_position(n) - p0)
-            q_true = quat.mul(q_h_w, w.q_w_n(n))
-            da = quat.geodesic_angle(q_true, est.node_orientation[n])
-            out[f"n{n}"] = (float(np.linalg.norm(dp)), float(da))
-        for s, p in est.strut_position.items():
-            if est.strut_root.get(s) != root or s not in w.strut_ids:
-                continue
-            dp = np.asarray(p) - quat.rotate(q_h_w, w.strut_position(s) - p0)
-            q_true = quat.mul(q_h_w, w.q_w_s(s))
-            da = quat.geodesic_angle(q_true, est.strut_orientation[s])
-            out[f"s{s}"] = (float(np.linalg.norm(dp)), float(da))
+        dp = np.asarray(p_est, dtype=np.float64) - quat.rotate(q_h_w, np.asarray(p_true) - p0)
+        da = quat.geodesic_angle(quat.mul(q_h_w, np.asarray(q_true)), np.asarray(q_est))
+        err = np.sqrt(np.einsum("ki,ki->k", dp, dp))
+        for name, e, a in zip(names, err.tolist(), da.tolist(), strict=True):
+            out[name] = (e, a)
     return out
 
 

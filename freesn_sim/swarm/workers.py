@@ -9,7 +9,9 @@ in this one, every boundary a real one.
   :class:`multiprocessing.connection.Connection`; the worker is a fresh interpreter,
   ``python -m freesn_sim.swarm.workerproc FD``), the truth of that worker's modules only; the
   workers send back actuator commands.  The chips (sensor models) run next to their
-  agents, seeded by module id.
+  agents, seeded by module id.  A snapshot goes only when the worker's pipe has room
+  (:class:`SnapshotPipe`): a worker that falls behind skips steps instead of blocking the
+  world and the coordinator.
 * **Coordinator** (this process): :class:`freesn_coordinator.daemon.CoordinatorService`, as in
   the single-process swarm; identification, fusion and the figures are read from it.
 * **Time**: real time (``CLOCK_MONOTONIC``, which every process shares).  The virtual clock of
@@ -23,13 +25,16 @@ Modules go to workers round-robin, nodes first (a node's localizer costs several
 
 from __future__ import annotations
 
+import array
 import asyncio
 import contextlib
+import fcntl
 import os
 import pickle
 import socket
 import subprocess
 import sys
+import termios
 import time
 from multiprocessing.connection import Connection
 from typing import Any
@@ -69,6 +74,48 @@ def spawn_worker(env: dict[str, str]) -> tuple[subprocess.Popen[bytes], Connecti
     return p, Connection(mine.detach())
 
 
+#: snapshots a worker's pipe may hold unread before the world skips that worker's next ones
+SNAPSHOT_BACKLOG = 4
+#: bytes of kernel bookkeeping allowed per queued message (a 24 kB frame takes 24.8 kB)
+_FRAME_SLACK = 2048
+#: the send buffer asked for at least (the kernel doubles it): small frames (a few modules a
+#: worker) still queue several steps, not one or two
+_MIN_SNDBUF = 32768
+
+
+class SnapshotPipe:
+    """The world's end of one worker's pipe for snapshots: a snapshot is sent only when the
+    pipe has room for it, else skipped (the worker has older ones unread and uses only the
+    latest), so a worker that falls behind never blocks the world's loop — and with it the
+    coordinator — as a blocking write into a full pipe would.  The pipe's send buffer is sized
+    for :data:`SNAPSHOT_BACKLOG` snapshots of ``frame_bytes`` (more of small ones): a lagging
+    worker reads at most a few steps old."""
+
+    def __init__(self, conn: Connection, frame_bytes: int) -> None:
+        self.conn = conn
+        self.frame_bytes = int(frame_bytes)
+        self.sent = 0
+        self.skipped = 0
+        sock = socket.socket(fileno=os.dup(conn.fileno()))
+        try:  # the kernel doubles the value set (bookkeeping): ask for half
+            want = SNAPSHOT_BACKLOG * (self.frame_bytes + _FRAME_SLACK) // 2
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, max(want, _MIN_SNDBUF))
+            self._size = int(sock.getsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF))
+        finally:
+            sock.close()
+
+    def send(self, frame: bytes) -> bool:
+        """Send one snapshot frame if the pipe has room now (True), else skip it (False)."""
+        queued = array.array("i", [0])
+        fcntl.ioctl(self.conn.fileno(), termios.TIOCOUTQ, queued)
+        if self._size - int(queued[0]) < len(frame) + _FRAME_SLACK:
+            self.skipped += 1
+            return False
+        self.conn.send_bytes(frame)
+        self.sent += 1
+        return True
+
+
 def _pct(xs: list[float], q: float) -> float | None:
     return None if not xs else round(float(np.percentile(xs, q)) * 1e3, 3)
 
@@ -92,6 +139,8 @@ class WorkerSwarm(Swarm):
         self._stats_waits: dict[int, asyncio.Future[dict[str, Any]]] = {}
         self._lags: list[float] = []
         self._step_wall = 0.0
+        self._step_cpu = 0.0  # CPU s of the world steps (this thread's: the event loop's)
+        self.pipes: list[SnapshotPipe] = []
 
     # ---------------------------------------------------------------- world port
     def _on_readable(self, i: int) -> None:
@@ -122,12 +171,13 @@ class WorkerSwarm(Swarm):
         dt = self.opts.world_dt
         nxt = loop.time()
         while True:
-            t0 = time.perf_counter()
-            for conn, snap in zip(self.conns, self.server.step(loop.time()), strict=True):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            for pipe, snap in zip(self.pipes, self.server.step(loop.time()), strict=True):
                 with contextlib.suppress(BrokenPipeError, OSError):
-                    conn.send_bytes(b"S" + snap.tobytes())
+                    pipe.send(b"S" + snap.tobytes())
             self.world_steps += 1
             self._step_wall += time.perf_counter() - t0
+            self._step_cpu += time.thread_time() - c0
             nxt += dt
             await asyncio.sleep(max(0.0, nxt - loop.time()))
 
@@ -178,6 +228,10 @@ class WorkerSwarm(Swarm):
         book = {m.packed: a for m, a in self.addresses.items()}
         for conn in self.conns:
             conn.send_bytes(b"P" + pickle.dumps({"op": "book", "book": book}))
+        self.pipes = [
+            SnapshotPipe(conn, 1 + 8 * lay.size)
+            for conn, lay in zip(self.conns, self.layouts, strict=True)
+        ]
 
     async def stop_workers(self) -> None:
         """Tell every worker to stop, collect its stats, join it (terminate if it hangs)."""
@@ -263,6 +317,7 @@ class WorkerSwarm(Swarm):
                     "modules": len(self.layouts[i].node_ids) + len(self.layouts[i].strut_ids),
                     "run_cpu_s": round(float(r.get("run_cpu_s", float("nan"))), 3),
                     "snapshots": r.get("snapshots"),
+                    "snapshots_skipped": self.pipes[i].skipped if i < len(self.pipes) else None,
                     "loop_lag_ms_p50": _pct(r.get("lags", []), 50),
                     "loop_lag_ms_p99": _pct(r.get("lags", []), 99),
                     "loop_lag_ms_max": _pct(r.get("lags", []), 100),
@@ -291,6 +346,13 @@ class WorkerSwarm(Swarm):
                 "clock": "real time (CLOCK_MONOTONIC shared by all processes)",
                 "parent_run_cpu_s": round(parent_cpu, 3),
                 "world_step_wall_s": round(self._step_wall, 3),
+                # the world's share of parent_run_cpu_s (step, due fields, snapshots, sends);
+                # the rest is the coordinator, the UDP plumbing and the pipes' commands
+                "world_step_cpu_s": round(self._step_cpu, 3),
+                "world_step_cpu_ms_mean": (
+                    round(self._step_cpu / self.world_steps * 1e3, 3) if self.world_steps else None
+                ),
+                "field_model_evaluations": self.port.fields.evaluations,
                 "world_steps_expected": round(sim / self.opts.world_dt),
                 "field_evaluations": self.server.field_evaluations,
                 "parent_loop_lag_ms_p50": _pct(self._lags, 50),

@@ -264,10 +264,13 @@ def project(
 def r_n_v(t: Topology, r: F64) -> F64:
     """``R_N_V`` ``(n_att, 3, 3)`` of every attached vehicle: ``R_W_Nᵀ R_W_S`` (lower) or
     ``R_W_Nᵀ R_W_S D`` (upper, :data:`~freesn_sim.world.state.D_UPPER`), Sec. IV-A."""
-    r_w_v = r[t.a_s].copy()
-    r_w_v[t.upper] = r_w_v[t.upper] @ D_UPPER
+    # R D flips the y and z columns of R (D diagonal ±1): a sign per column, the same numbers
+    r_w_v = r[t.a_s] * np.where(t.upper[:, None], _D_UPPER_DIAG, 1.0)[:, None, :]
     out: F64 = np.swapaxes(r[t.a_n], 1, 2) @ r_w_v
     return out
+
+
+_D_UPPER_DIAG: F64 = np.diag(D_UPPER).copy()
 
 
 def solve_rates(t: Topology, r: F64, lengths: F64, cmd: F64, w_slip: F64, spec: ModuleSpec) -> F64:

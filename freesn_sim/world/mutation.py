@@ -23,7 +23,7 @@ from freesn_agent.spec import SPEC, ModuleSpec
 
 from ..vehicle import body_to_wheel, relative_rate, slip_weights
 from . import closure
-from .state import D_UPPER, NODE, STRUT, Connector, StepReport, WorldState
+from .state import D_UPPER, NODE, STRUT, Connector, StepReport, TruthToken, WorldState
 from .view import WorldView
 
 F64 = NDArray[np.float64]
@@ -66,6 +66,16 @@ class World(WorldView):
             )
         )
         self._w_slip = slip_weights(spec)  # (3,) square roots of the contact-slip metric
+        #: (topology, r, p) the last step left the world in, when nothing could move it on
+        #: (see :meth:`_at_rest`); None otherwise
+        self._rest: tuple[closure.Topology, F64, F64] | None = None
+        self.rest_steps = 0  # steps taken through the at-rest path
+
+    def truth_token(self, module_id: int | None = None) -> TruthToken:
+        """What the world's truth is now (:class:`~freesn_sim.world.state.TruthToken`): a
+        reader that kept the token of its last read knows, by ``==``, whether anything a sensor
+        reads changed since.  ``module_id`` is ignored (any module: one world, one token)."""
+        return TruthToken(self._state)
 
     def view(self) -> WorldView:
         """A read-only :class:`WorldView` of this world (live: it follows every later change)."""
@@ -146,6 +156,7 @@ class World(WorldView):
         st.p[rs] = st.p[rn] + self.reach(strut_id, side) * (st.r[rn] @ p)
         st.placed[rs] = True
         st.topo = None
+        st.version += 1
 
     # ------------------------------------------------------------------ connections
     def attach(
@@ -175,6 +186,7 @@ class World(WorldView):
         self.check_attach(strut_id, side, node_id, tolerance)
         c.node = node_id
         st.topo = None
+        st.version += 1
         if settle:
             saved = (st.r.copy(), st.p.copy(), st.residual)
             try:
@@ -182,6 +194,7 @@ class World(WorldView):
             except ValueError:
                 c.node = None
                 st.topo = None
+                st.version += 1
                 st.r, st.p, st.residual = saved
                 st.q_cache = None
                 raise
@@ -200,6 +213,7 @@ class World(WorldView):
         if c.node is not None:
             c.node = None
             self._state.topo = None
+            self._state.version += 1
 
     def carry(self, strut_id: int, position: ArrayLike, q_w_s: ArrayLike) -> None:
         """Put strut ``strut_id`` (both connectors free) at ``position`` ``(3,)`` m with
@@ -221,6 +235,7 @@ class World(WorldView):
         st.placed[rs] = True
         st.q_cache = None
         st.topo = None
+        st.version += 1
 
     def set_fixed(self, kind: str, ident: int, fixed: bool) -> None:
         """Hold (``fixed=True``) or release module ``(kind, ident)``; kind "node" or "strut"."""
@@ -229,6 +244,7 @@ class World(WorldView):
         st = self._state
         st.fixed[st.row(kind, ident)] = fixed
         st.topo = None
+        st.version += 1
 
     def _topology(self) -> closure.Topology:
         """The attachments' :class:`~freesn_sim.world.closure.Topology`, cached in the state."""
@@ -253,6 +269,7 @@ class World(WorldView):
         st.r, st.p, res = closure.project(t, st.r, st.p, st.reaches(t.att), max_iter)
         st.q_cache = None
         st.residual = res
+        st.version += 1
         if res > st.closure_tol:
             raise ValueError(f"connections cannot be closed: residual {res:.3e} m")
         return res
@@ -280,6 +297,8 @@ class World(WorldView):
         st = self._state
         spec = st.spec
         t = self._topology()
+        if self._at_rest(t):
+            return self._step_at_rest(dt)
         # lifters (Table I rated speed)
         dh = spec.lifter_speed * dt
         moved: list[tuple[tuple[int, Side], float]] = []
@@ -327,19 +346,23 @@ class World(WorldView):
             # ground-truth slip: commanded wheel angles minus what the vehicles really rolled
             rolled = body_to_wheel(rho[:, 1:], spec)  # Eq. 26
             err = (rho - relative_rate(cmd, spec) * dt) * self._w_slip  # Eq. 7
-            slip_rms = math.sqrt(float(np.mean(np.sum(err * err, axis=1))) / 2.0) / dt
+            slip_rms = math.sqrt(float(np.sum(err * err)) / n_att / 2.0) / dt
+            cmd_dt = cmd * dt  # the same products as cmd[a] * dt, in one call
+            lateral = (spec.node_radius * rho[:, 0]).tolist()
             for a, (s, sd, _) in enumerate(t.att):
                 c = st.conn[(s, sd)]
-                c.wheel_slip = c.wheel_slip + cmd[a] * dt - rolled[a]
-                c.lateral_slip += spec.node_radius * float(rho[a, 0])
-            omega_b = np.zeros_like(st.omega_b)
+                c.wheel_slip = c.wheel_slip + cmd_dt[a] - rolled[a]
+                c.lateral_slip += lateral[a]
+            omega_b = np.zeros(st.omega_b.shape)
             omega_b[rot] = rv[n_att:] / dt
         else:
             st.residual = 0.0
-            omega_b = np.zeros_like(st.omega_b)
+            omega_b = np.zeros(st.omega_b.shape)
         st.q_cache = None
         for c in st.conn.values():
-            c.wheel_angle = c.wheel_angle + c.wheel_cmd * dt
+            w_cmd = c.wheel_cmd
+            if w_cmd[0] != 0.0 or w_cmd[1] != 0.0:  # a still wheel keeps its angle exactly
+                c.wheel_angle = c.wheel_angle + w_cmd * dt
         # true kinematic derivatives (mean over the step) for IMU models
         st.omega_b = omega_b
         v = (st.p - p_old) / dt
@@ -351,13 +374,55 @@ class World(WorldView):
             if dw_z[row] != 0.0:
                 st.psi_h[nid] = wrap_angle(st.psi_h[nid] + float(dw_z[row]))
         st.time += dt
+        st.version += 1
         events = self._attach_detach()
+        # the next step may take the at-rest path if this one closed the loops and changed
+        # nothing that the next one could carry on (no event; lifters and wheels checked then)
+        closed = st.residual <= st.closure_tol and not events and not stalled
+        self._rest = (t, st.r, st.p) if closed and st.topo is t else None
         return StepReport(
             time=st.time,
             closure_residual=st.residual,
             slip_speed_rms=slip_rms,
             events=tuple(events),
             stalled=tuple(stalled),
+        )
+
+    def _at_rest(self, t: closure.Topology) -> bool:
+        """True when a full step would leave every pose as it is: the last step closed the
+        loops of this same topology and left ``r`` / ``p`` untouched since, no lifter is away
+        from its target and no wheel is commanded.  Then the projection starts from its own
+        fixed point (to its 1e-13 m tolerance) and every rate is zero, so :meth:`step` takes
+        :meth:`_step_at_rest` instead (a world at rest between identification swings costs
+        ≈ 25 µs a step instead of ≈ 230 µs; ``bench/bench_swarm_scale.py``)."""
+        rest = self._rest
+        st = self._state
+        if rest is None or rest[0] is not t or rest[1] is not st.r or rest[2] is not st.p:
+            return False
+        for c in st.conn.values():
+            if c.height != c.height_cmd or c.wheel_cmd[0] != 0.0 or c.wheel_cmd[1] != 0.0:
+                return False
+        return True
+
+    def _step_at_rest(self, dt: float) -> StepReport:
+        """:meth:`step` of a world at rest (:meth:`_at_rest`): poses, wheel angles, slips, H
+        yaws and connections stay; rates and velocities are zero and the acceleration is the
+        change of velocity over the step (as the full step computes them).  The attach/detach
+        check is skipped: its inputs (heights, poses, topology) are those it last ran on."""
+        st = self._state
+        if st.v.any() or st.acc.any() or st.omega_b.any():  # else these stay zero
+            st.omega_b = np.zeros(st.omega_b.shape)
+            st.acc = -st.v / dt  # (v = 0 − v_prev) / dt
+            st.v = np.zeros_like(st.v)
+            st.version += 1
+        st.time += dt
+        self.rest_steps += 1
+        return StepReport(
+            time=st.time,
+            closure_residual=st.residual,
+            slip_speed_rms=0.0,
+            events=(),
+            stalled=(),
         )
 
     def _attach_detach(self) -> list[str]:
@@ -374,16 +439,19 @@ class World(WorldView):
                 continue
             if not st.placed[st.strut_row[sid]]:
                 continue
-            best: tuple[float, int] | None = None
             other = st.conn[(sid, side.other)].node
-            for nid in st.node_row:
-                if nid == other:
-                    continue
-                g = self.gap(sid, side, nid)
-                if g <= st.attach_distance and (best is None or g < best[0]):
-                    best = (g, nid)
-            if best is None:
+            nids = [nid for nid in st.node_row if nid != other]
+            if not nids:
                 continue
+            # :meth:`gap` to every candidate node at once: |p_S − σ l z_S − p_N|
+            rs = st.strut_row[sid]
+            centre = st.p[rs] - side.z_sign * self.reach(sid, side) * st.r[rs, :, 2]
+            rows = [st.node_row[nid] for nid in nids]
+            gaps = np.linalg.norm(centre[None, :] - st.p[rows], axis=1)
+            k = int(np.argmin(gaps))
+            if gaps[k] > st.attach_distance:
+                continue
+            best = (float(gaps[k]), nids[k])
             try:
                 self.attach(sid, side, best[1])
             except ValueError:

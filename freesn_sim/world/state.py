@@ -78,6 +78,28 @@ class Connector:
     lateral_slip: float = 0.0  # m, cumulative
 
 
+class TruthToken:
+    """What a world's truth was read at: equal tokens (``==``) mean that nothing a sensor reads
+    changed in between (same :attr:`WorldState.version` and the same ``r`` / ``p`` arrays,
+    which the world replaces rather than writes).  Holds the arrays, so an old token never
+    matches a new array at a recycled address."""
+
+    __slots__ = ("p", "r", "version")
+
+    def __init__(self, st: WorldState) -> None:
+        self.version, self.r, self.p = st.version, st.r, st.p
+
+    def __eq__(self, other: object) -> bool:
+        return (
+            isinstance(other, TruthToken)
+            and self.version == other.version
+            and self.r is other.r
+            and self.p is other.p
+        )
+
+    __hash__ = None  # type: ignore[assignment]
+
+
 Attachment = tuple[int, Side, int]
 """``(strut_id, side, node_id)`` of one attached connector."""
 
@@ -112,6 +134,9 @@ class WorldState:
         self.time = 0.0  # s
         self.residual = 0.0  # m, closure residual after the last step / settle
         self.n_steps = 0  # steps taken with at least one attachment
+        #: bumped by every change of what a sensor reads (poses, rates, heights, wheel angles,
+        #: connections): :class:`TruthToken`
+        self.version = 0
         self.kind: list[str] = []
         self.ident: list[int] = []
         self.node_row: dict[int, int] = {}
@@ -144,6 +169,7 @@ class WorldState:
         self.acc = np.vstack([self.acc, np.zeros((1, 3))])
         self.omega_b = np.vstack([self.omega_b, np.zeros((1, 3))])
         self.topo = None
+        self.version += 1
         return row
 
     def row_n(self, node_id: int) -> int:
@@ -183,9 +209,11 @@ class WorldState:
         )
 
     def reaches(self, att: list[Attachment]) -> F64:
-        """``(len(att),)`` m: ``l = spec.strut_reach_at(h)`` of each attachment's magnet height."""
-        f = self.spec.strut_reach_at
-        return np.array([f(self.conn[(s, sd)].height) for s, sd, _ in att])
+        """``(len(att),)`` m: ``l = spec.strut_reach_at(h)`` of each attachment's magnet height
+        (``strut_reach + max(0, −h)``, for all of them in one expression)."""
+        h = np.array([self.conn[(s, sd)].height for s, sd, _ in att], dtype=np.float64)
+        out: F64 = self.spec.strut_reach + np.maximum(0.0, -h)
+        return out
 
     def wheel_cmds(self, att: list[Attachment]) -> F64:
         """``(len(att), 2)`` rad/s: each attachment's commanded (clipped) wheel speeds."""

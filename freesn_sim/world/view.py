@@ -372,7 +372,10 @@ class WorldView:
         m [strut, side])`` of struts ``ids``: :meth:`wheel_angles` / :meth:`magnet_height` for
         many struts in one call."""
         st = self._state
-        cs = [st.connector(s, side) for s in ids for side in (Side(0), Side(1))]
+        for s in ids:
+            st.row_s(s)  # ValueError for an unknown strut, as connector() raises
+        conn, lower, upper = st.conn, Side.LOWER, Side.UPPER
+        cs = [c for s in ids for c in (conn[(s, lower)], conn[(s, upper)])]
         ang = np.array([c.wheel_angle for c in cs], dtype=np.float64).reshape(len(ids), 2, 2)
         h = np.array([c.height for c in cs], dtype=np.float64).reshape(len(ids), 2)
         return ang, h
