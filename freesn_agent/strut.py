@@ -31,10 +31,10 @@ from protocol import messages as pm
 
 from .control.arc import ArcController
 from .filters.bias import RestGyroBias
-from .filters.common import Status
-from .filters.covariance import RAW_ACCEL_TILT, Sym6, strut_accuracy
-from .filters.strut import Correction, StrutFilter, z_meas_h
-from .filters.yaw import YawFilter, yaw_rate_input
+from .filters.covariance import RAW_ACCEL_TILT, Sym6
+from .filters.strut import Correction, StrutFilter
+from .filters.strut_pair import YAW_MEASUREMENT_NOISE, SideInput, StrutFilters
+from .filters.yaw import YawFilter
 from .frames import tangent_basis
 from .health import CONTROL, ModuleHealth, may_control
 from .identify import DEFAULT_FORMAT, BitEncoder, BitFrameFormat
@@ -62,6 +62,8 @@ class SideState:
     node_w: tuple[float, float, float] = (0.0, 0.0, 0.0)
     p_n: tuple[float, float, float] | None = None
     p_t: float = -math.inf
+    #: the other arrays located in the same report (node frame): the localisation's error model
+    others: tuple[tuple[float, float, float], ...] = ()
     seen_t: float = -math.inf  # last report listing this side's track (occluded or not)
     #: the lifter's height (m), modelled from the commands at the rated speed (Table I)
     height_est: float = 0.0
@@ -116,9 +118,11 @@ class StrutCore:
         # (freesn_lab/filters/FILTERS.md, "Which correction")
         self.accel_tilt = RAW_ACCEL_TILT if accel_tilt is None else float(accel_tilt)
         correction = Correction.PAPER if accel_tilt is None else Correction.HEADING
-        self.filter = StrutFilter(spec=spec, correction=correction)
+        # Sec. IV-B2/3: the orientation and yaw-difference filters (sans-IO, also replayed offline)
+        self.filters = StrutFilters(
+            spec=spec, correction=correction, yaw_measurement_noise=YAW_MEASUREMENT_NOISE
+        )
         self.gyro_bias = RestGyroBias()  # estimated whenever the strut is at rest
-        self.yaw = YawFilter()
         self.arc = ArcController(spec=spec)
         self.targets_reached = 0
         self.done: list[tuple[float, int]] = []  # (t, command_id) carried out: StrutReport.done
@@ -135,8 +139,6 @@ class StrutCore:
         self._last_rep = -math.inf
         self._t0 = 0.0
         self.q_h_s: tuple[float, float, float, float] | None = None
-        self.yaw_diff: float | None = None
-        self.yaw_var: float | None = None  # the yaw filter's P with yaw_diff
         self.outbox: list[Out] = []
         self.answered: list[tuple[float, int, Side]] = []  # (t, request_id, side)
 
@@ -172,36 +174,43 @@ class StrutCore:
         if dt > 0.0:
             gyro = gyro - np.asarray(self.gyro_bias.update(dt, gyro, accel, still))
         self.accel, self.gyro = accel, gyro
-        ref = self.reference_side()
-        if ref is None or dt <= 0.0:
+        if dt <= 0.0:
             return
-        st = self.sides[ref]
-        if st.node_q is None:
-            return
-        z_h = None
-        if st.p_n is not None and now - st.p_t < 0.2:
-            z_h = z_meas_h(st.p_n, ref, st.node_q)
-        est = self.filter.update(
-            gyro.tolist(),
-            accel.tolist(),
-            self.wheel_rate[int(ref)].tolist(),
-            st.node_q,
-            st.node_w,
-            z_h,
-            dt,
-            side=ref,
-        )
-        self.q_h_s = est.q_h_s
-        lo, up = self.sides[Side.LOWER], self.sides[Side.UPPER]
-        if ref is Side.LOWER and up.node_q is not None and lo.p_n and up.p_n:
-            # Sec. IV-B3, Eq. 16-19: yaw of H_upper-node in H_lower-node
-            zf = z_meas_h(lo.p_n, Side.LOWER, lo.node_q) if lo.node_q else None
-            zc = z_meas_h(up.p_n, Side.UPPER, up.node_q)
-            fresh = now - lo.p_t < 0.2 and now - up.p_t < 0.2
-            u = yaw_rate_input(est.q_h_s, est.omega_go_s, est.omega_go_s)
-            y = self.yaw.update(u, dt, zf if fresh else None, zc if fresh else None)
-            if y.status is not Status.UNINITIALISED and math.isfinite(y.yaw_diff):
-                self.yaw_diff, self.yaw_var = y.yaw_diff, y.variance
+        est = self.filters.update(gyro, accel, self.wheel_rate, self.side_inputs(now), dt)
+        if est is not None:
+            self.q_h_s = est.q_h_s
+
+    @property
+    def filter(self) -> StrutFilter:
+        """The strut orientation filter (Sec. IV-B2)."""
+        return self.filters.filter
+
+    @property
+    def yaw(self) -> YawFilter:
+        """The yaw-difference filter (Sec. IV-B3)."""
+        return self.filters.yaw
+
+    @property
+    def yaw_diff(self) -> float | None:
+        """ψ (rad) while both sides are attached and it was estimated, else None."""
+        return self.filters.yaw_diff
+
+    @property
+    def yaw_var(self) -> float | None:
+        """The yaw filter's P (rad²) with :attr:`yaw_diff`."""
+        return self.filters.yaw_var
+
+    def side_inputs(self, now: float) -> dict[Side, SideInput | None]:
+        """What each attached side's node last reported (:class:`SideInput`), None if detached."""
+        out: dict[Side, SideInput | None] = {}
+        for side, st in self.sides.items():
+            if st.node is None:
+                out[side] = None
+                continue
+            out[side] = SideInput(
+                st.node.num, st.node_q, st.node_w, st.p_n, now - st.p_t, st.others
+            )
+        return out
 
     def reference_side(self) -> Side | None:
         if self.sides[Side.LOWER].node is not None:
@@ -231,10 +240,9 @@ class StrutCore:
         st.node_q, st.p_n, st.p_t = None, None, -math.inf
         st.target = None
         if was_ref:
-            self.filter.reset(None)
+            self.filters.reset()
             self.q_h_s = None
-        self.yaw = YawFilter()
-        self.yaw_diff = None
+        self.filters.reset_yaw()
 
     def _check_attachments(self, now: float) -> None:
         """Drop attachments the strut's own evidence contradicts (see the module docstring)."""
@@ -346,6 +354,9 @@ class StrutCore:
                     st.seen_t = now
                     if t.score > 0.0:  # score 0: occluded, no position of its own (node.py)
                         st.p_n, st.p_t = t.p_n, now
+                        st.others = tuple(
+                            o.p_n for o in msg.tracks if o.track_id != t.track_id and o.score > 0
+                        )
             return None
         if isinstance(msg, pm.AttachSide):
             st = self.sides[msg.side]
@@ -357,8 +368,9 @@ class StrutCore:
                     msg.command_id or 1, pm.AckStatus.REJECTED, "magnets retracted: not attached"
                 )
             if st.node != msg.node:
-                self.filter.reset(None)
-                st.p_t = now  # the stale timer starts now
+                # a new node on this side: the filters restart what it invalidates
+                # (StrutFilters.update: the orientation if it is the reference side, ψ always)
+                st.node_q, st.p_n, st.p_t = None, None, now  # the stale timer starts now
             st.node, st.track_id = msg.node, msg.track_id
             self._stop_encoding(msg.side)
             return pm.CommandAck(msg.command_id or 1)
@@ -465,8 +477,7 @@ class StrutCore:
             cov: Sym6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
             yaw_var: float | None = None
             if self.q_h_s is not None and ref is not None:
-                yv = self.yaw_var if self.yaw_diff is not None else None
-                cov, yaw_var = strut_accuracy(q, self.accel_tilt, yv, self.filter.correction)
+                cov, yaw_var = self.filters.accuracy(q, self.accel_tilt, self.side_inputs(now))
             self.outbox.append(
                 (
                     self.coordinator,

@@ -535,16 +535,24 @@ class CoordinatorCore:
         ]
 
     def _free_ends(self, root: Any) -> dict[int, tuple[Side, np.ndarray, np.ndarray]]:
-        """Struts of the group rooted at ``root`` with one free connector: (free side,
-        predicted node centre on it, strut centre), root frame."""
+        """Struts of the group rooted at ``root`` with one free connector that could hold a node:
+        (free side, predicted node centre on it, strut centre), root frame.  A side whose strut
+        reports its magnets above the capture height cannot be on a node (as in
+        :meth:`_return_search`): offering it to the pose search re-attached a connector that
+        was being lifted away, which the strut's next report undid, 10–20 times a second
+        (fig18 roll 3: one fused pose 187 mm off)."""
         est = self.estimate
         out = {}
         for sid, pos in est.free_end_position.items():
             if est.strut_root.get(sid) != root:
                 continue
+            rep = self.struts.get(sid, StrutView()).report
             for side in Side:
-                if (sid, side) not in self.edges and (sid, side.other) in self.edges:
-                    out[sid] = (side, np.asarray(pos), np.asarray(est.strut_position[sid]))
+                if (sid, side) in self.edges or (sid, side.other) not in self.edges:
+                    continue
+                if rep is not None and rep.magnet_height[int(side)] > SPEC.magnet_capture_height:
+                    continue
+                out[sid] = (side, np.asarray(pos), np.asarray(est.strut_position[sid]))
         return out
 
     def _on_strut_report(self, now: float, sid: int, rep: pm.StrutReport) -> None:

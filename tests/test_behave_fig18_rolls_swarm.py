@@ -13,6 +13,7 @@ rolls in the truth-driven driver (``test_demos_physics.py``).
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -41,6 +42,11 @@ def test_fig18_rolls_four_times_through_the_swarm(seed: int) -> None:
     )
     res = run_on_loop(Swarm(opts).run())
     b = res["behaviour"]
+    pd = b["poses_during"]
+    keys = ("position_rms_mm", "start_position_rms_mm", "position_rms_over_start")
+    summary = {"seed": seed, "phase": b["phase"], "com_travel_m": b["com_travel_m"]}
+    summary |= {k: pd[k] for k in keys} | {"run_cpu_s": res["run_cpu_s"]}
+    print(json.dumps(summary))  # `pytest -m demo -s` shows it
     # four rolls done: 11 steps each
     assert b["phase"] == "DONE", b["detail"]
     assert len(b["steps"]) == 44
@@ -59,6 +65,5 @@ def test_fig18_rolls_four_times_through_the_swarm(seed: int) -> None:
     assert abs(dy) < 0.02, b["com_travel_m"]
     assert res["world"]["max_violation_m"] < 0.5e-3
     # fused poses while it rolled: every sample scored against the truth at its time
-    pd = b["poses_during"]
     assert pd["samples"] >= 900
     assert pd["position_max_mm"] < 20.0, pd

@@ -210,3 +210,31 @@ def test_one_bad_edge_does_not_freeze_the_estimate() -> None:
     core.fuse(0.4)
     assert 6 in core.estimate.strut_position and not core.unfit
     assert np.all(np.isfinite(core.estimate.strut_position[6]))
+
+
+def test_the_pose_search_offers_no_connector_whose_magnets_are_up() -> None:
+    """A strut's free side with its magnets retracted is not a free end for Fig. 6's pose
+    search (it would be attached to the node it is being lifted off, then dropped again)."""
+    from freesn_coordinator.fusion import ConfigurationEstimate
+
+    core = CoordinatorCore(optimise=False)
+    s5, _ = _connected(core)  # strut 5 LOWER on node 1; its UPPER side free
+    z = np.zeros(3)
+    core.estimate = ConfigurationEstimate(
+        roots=(1,),
+        node_root={1: 1},
+        strut_root={5: 1},
+        node_position={1: z},
+        node_orientation={1: np.array([1.0, 0.0, 0.0, 0.0])},
+        node_yaw={1: 0.0},
+        strut_position={5: np.array([0.0, 0.0, 0.1])},
+        strut_orientation={5: np.array([1.0, 0.0, 0.0, 0.0])},
+        free_end_position={5: np.array([0.0, 0.0, 0.2])},
+    )
+    down = (0.0006, SPEC.magnet_capture_height - 1e-4)
+    core.on_message(0.2, s5, strut_report(0.2, (NODE1, None), down))
+    assert list(core._free_ends(1)) == [5]
+    assert core._free_ends(1)[5][0] is Side.UPPER
+    up = (0.0006, SPEC.magnet_capture_height + 1e-4)
+    core.on_message(0.3, s5, strut_report(0.3, (NODE1, None), up))
+    assert core._free_ends(1) == {}
