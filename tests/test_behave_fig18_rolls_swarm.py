@@ -3,7 +3,7 @@ issue 13 checked: the shipped ``rolling`` behaviour, started by an operator's si
 driven from the modules' own estimates (the same run as ``freesn swarm --world physics
 --scenario fig18 --behaviour rolling --calibrate-imu --json``).
 
-Not part of ``make test``: the run is ≈ 625 s simulated in ≈ 300–340 s CPU (2026-12-15), over
+Not part of ``make test``: the run is ≈ 620 s simulated in ≈ 340–350 s CPU (2026-12-15), over
 the 300 s a suite test may take and a third of CI's 15-minute budget by itself.  It is marked
 ``demo`` (``pyproject.toml`` deselects that marker by default) and runs with ``make test-demos``
 or ``pytest -m demo tests/test_behave_fig18_rolls_swarm.py`` (no timeout).  The suite runs the
