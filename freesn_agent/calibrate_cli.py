@@ -64,6 +64,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_imu_arguments(p)
 
 
+def check_recording(cfg: Any, frames: int, hz: float, min_frames: int, what: str) -> None:
+    """The checks before :func:`record_frames` on a node: ``ConfigError`` if ``cfg`` is not a
+    node's (``what`` it has to calibrate, for the message), ``frames < min_frames`` or ``hz``
+    outside (0, 1000]."""
+    if cfg.kind != "node":
+        raise ConfigError(f"{cfg.source}: agent.kind: only a node has {what} to calibrate")
+    if frames < min_frames:
+        raise ConfigError(f"--frames must be >= {min_frames}, got {frames}")
+    if not 0.0 < hz <= 1000.0:
+        raise ConfigError(f"--hz must lie in (0, 1000], got {hz}")
+
+
 def record_frames(
     cfg: Any,
     frames: int,
@@ -120,12 +132,7 @@ def calibrate_node(
     from .localizer.calibration import OFFSET_MAX, estimate
     from .localizer.options import calibration_path, localizer_options
 
-    if cfg.kind != "node":
-        raise ConfigError(f"{cfg.source}: agent.kind: only a node has magnetometers to calibrate")
-    if frames < 2:
-        raise ConfigError(f"--frames must be >= 2, got {frames}")
-    if not 0.0 < hz <= 1000.0:
-        raise ConfigError(f"--hz must lie in (0, 1000], got {hz}")
+    check_recording(cfg, frames, hz, 2, "magnetometers")
     opts = localizer_options(cfg)
     path = Path(out) if out is not None else calibration_path(cfg, opts)[0]
     if path is None:

@@ -38,17 +38,12 @@ def calibrate_shell(
     """Record frames, choose the node's shell scale and write the node response file.
 
     Returns ``(choice, path)`` (:class:`~freesn_agent.localizer.shell_cal.KappaChoice`)."""
-    from .calibrate_cli import record_frames
+    from .calibrate_cli import check_recording, record_frames
     from .localizer.model import Localizer
     from .localizer.options import calibration_path, load_calibration, localizer_options
     from .localizer.shell_cal import KappaSet, NodeResponse, choose
 
-    if cfg.kind != "node":
-        raise ConfigError(f"{cfg.source}: agent.kind: only a node has a shell to calibrate")
-    if frames < 4:
-        raise ConfigError(f"--frames must be >= 4 for the shell calibration, got {frames}")
-    if not 0.0 < hz <= 1000.0:
-        raise ConfigError(f"--hz must lie in (0, 1000], got {hz}")
+    check_recording(cfg, frames, hz, 4, "a shell")
     kset = KappaSet.load(kappa_set)
     opts = localizer_options(cfg)
     magcal = load_calibration(cfg, opts)

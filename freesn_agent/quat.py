@@ -4,7 +4,9 @@
 * ``q_a_b`` rotates vectors from frame *b* into frame *a* (the paper's :math:`{}^{a}_{b}\\hat q`),
   so ``rotate(q_a_b, v_b) == v_a`` and ``mul(q_a_b, q_b_c) == q_a_c``.
 * Every function is vectorised: quaternion arguments have shape ``(..., 4)``, vectors ``(..., 3)``,
-  matrices ``(..., 3, 3)``; leading axes broadcast.
+  matrices ``(..., 3, 3)``; leading axes broadcast.  The one exception is :func:`rotate3`, the
+  same rotation on plain floats for hot paths that turn one vector at a time (≈ 1 µs a call,
+  where numpy's ``cross`` on 3-vectors costs 15–70 µs).
 
 scipy's :class:`~scipy.spatial.transform.Rotation` is scalar-last; use :func:`to_scipy` /
 :func:`from_scipy` at the call rather than mixing orders.
@@ -12,6 +14,7 @@ scipy's :class:`~scipy.spatial.transform.Rotation` is scalar-last; use :func:`to
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -73,6 +76,19 @@ def rotate(q: ArrayLike, v: ArrayLike) -> F64:
     t = 2.0 * np.cross(u, v)
     out: F64 = v + w * t + np.cross(u, t)
     return out
+
+
+def rotate3(q: Sequence[float] | F64, v: Sequence[float] | F64) -> tuple[float, float, float]:
+    """:func:`rotate` of one vector ``v`` (3 floats) by one unit quaternion ``q`` (4 floats,
+    ``[w, x, y, z]``) in scalar arithmetic: the same expanded form ``v + 2w(u×v) + 2u×(u×v)``."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
 
 
 def to_matrix(q: ArrayLike) -> F64:

@@ -66,16 +66,9 @@ class Answering:
 def _rotate_unit(
     q: tuple[float, float, float, float], v: tuple[float, float, float]
 ) -> tuple[float, float, float]:
-    """``R(q) v`` normalised, in scalar floats: ``v + 2w(u×v) + 2u×(u×v)`` as
-    :func:`freesn_agent.quat.rotate` (``u`` the vector part of ``q = [w, x, y, z]``).  Called for
-    every open track of every node report (20 Hz each): numpy's ``cross`` on 3-vectors costs
-    ~70 µs a call, this ~1 µs."""
-    w, x, y, z = (float(c) for c in q)
-    a, b, c = (float(c) for c in v)
-    tx, ty, tz = 2.0 * (y * c - z * b), 2.0 * (z * a - x * c), 2.0 * (x * b - y * a)
-    ox = a + w * tx + (y * tz - z * ty)
-    oy = b + w * ty + (z * tx - x * tz)
-    oz = c + w * tz + (x * ty - y * tx)
+    """``R(q) v`` normalised (:func:`freesn_agent.quat.rotate3`: called for every open track of
+    every node report, 20 Hz each, where the array form costs ~70 µs a call)."""
+    ox, oy, oz = quat.rotate3(q, v)
     n = math.sqrt(ox * ox + oy * oy + oz * oz)
     return (ox / n, oy / n, oz / n)
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from freesn_agent.ids import Side
+from freesn_agent.quat import rotate3
 from freesn_agent.spec import SPEC, ModuleSpec
 from protocol import messages as pm
 
@@ -274,19 +275,8 @@ class Entity:
 
 # Scalar kernels (ARCHITECTURE "Vectorised numerics": scalar only where measured faster): a
 # scene rotates a few vectors per module, where freesn_agent.quat's array form costs ~15 µs a
-# call and this ~1 µs (tests/test_viz.py checks both agree).
-def _rot(q: Sequence[float], v: Sequence[float]) -> Vec3:
-    """``v`` rotated by unit quaternion ``q`` ([w, x, y, z]): ``v + 2w(u×v) + 2u×(u×v)``."""
-    w, x, y, z = q
-    vx, vy, vz = v
-    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
-
-
+# call and the scalar form (quat.rotate3, and this product) ~1 µs (tests/test_viz.py checks
+# both against the array forms).
 def _mul(p: Sequence[float], q: Sequence[float]) -> Quat:
     """Hamilton product ``p ⊗ q``."""
     pw, px, py, pz = p
@@ -336,7 +326,7 @@ def _node_entity(
 def _strut_entity(
     eid: str, label: str, pose: Pose, body: RGBA, ends: Sequence[RGBA], spec: ModuleSpec
 ) -> Entity:
-    z = _rot(pose.q, (0.0, 0.0, 1.0))
+    z = rotate3(pose.q, (0.0, 0.0, 1.0))
     h = 0.5 * spec.strut_height
     # the lower connector face towards the lower node (-z_S), the upper one towards +z_S
     faces = (_add(pose.position, z, -h), _add(pose.position, z, h))
@@ -357,7 +347,7 @@ def build_scene(view: ConfigurationView, spec: ModuleSpec = SPEC) -> list[Entity
         pose = where[f"node/{n}"]
         dets = tuple(
             Sphere(
-                _add(pose.position, _rot(pose.q, d.p_n), r),
+                _add(pose.position, rotate3(pose.q, d.p_n), r),
                 DETECTION_DIAMETER,
                 STATE_COLOURS[d.state],
             )
@@ -394,7 +384,7 @@ def build_truth_scene(
         q_h_w, p0 = (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
 
     def to_frame(p: Pose) -> Pose:
-        return Pose(_rot(q_h_w, _add(p.position, p0, -1.0)), _mul(q_h_w, p.q))
+        return Pose(rotate3(q_h_w, _add(p.position, p0, -1.0)), _mul(q_h_w, p.q))
 
     out = [
         _node_entity(f"truth/node/{n}", f"N{n}", to_frame(p), TRUTH_COLOUR, spec, ())

@@ -70,11 +70,12 @@ def _two_nodes_one_strut() -> ConfigurationView:
 
 
 def test_scene_scalar_quaternion_kernels_equal_freesn_agent_quat(rng: np.random.Generator) -> None:
-    from freesn_coordinator.scene import _mul, _rot
+    from freesn_coordinator.scene import _mul
 
     qs, ps, vs = quat.random(50, rng), quat.random(50, rng), rng.normal(size=(50, 3))
     for q, p, v in zip(qs, ps, vs, strict=True):
-        assert _rot(q, v) == pytest.approx(tuple(quat.rotate(q, v)), abs=1e-14)
+        assert quat.rotate3(q, v) == pytest.approx(tuple(quat.rotate(q, v)), abs=1e-14)
+        assert quat.rotate3(tuple(q.tolist()), tuple(v.tolist())) == quat.rotate3(q, v)
         assert _mul(p, q) == pytest.approx(tuple(quat.mul(p, q)), abs=1e-14)
 
 

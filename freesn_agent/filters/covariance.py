@@ -51,8 +51,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..quat import rotate3
 from .common import VecLike
-from .strut import Correction, _rot
+from .strut import Correction
 
 Vec3 = tuple[float, float, float]
 
@@ -124,7 +125,7 @@ def contact_error(
     un = math.sqrt(ux * ux + uy * uy + uz * uz)
     if not un > 1e-9:
         return ContactError(sigma, None, math.hypot(sigma, PULL_SLOPE * PULL_ONSET))
-    toward = _rot(q_h_n, ux / un, uy / un, uz / un)
+    toward = rotate3(q_h_n, (ux / un, uy / un, uz / un))
     excess = PULL_SLOPE * max(0.0, PULL_ONSET - theta)
     return ContactError(sigma, toward, math.hypot(sigma, excess))
 

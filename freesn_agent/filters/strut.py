@@ -48,6 +48,7 @@ import math
 from dataclasses import dataclass
 
 from ..ids import Side
+from ..quat import rotate3
 from ..spec import SPEC, ModuleSpec
 from .common import Status, VecLike, unit_quat
 from .node import ACCEL_RANGE, GYRO_RANGE
@@ -118,20 +119,7 @@ def z_meas_h(p_n: VecLike, side: Side, q_h_n: VecLike) -> Vec3:
     """
     sg = side.z_sign
     vx, vy, vz = sg * float(p_n[0]), sg * float(p_n[1]), sg * float(p_n[2])
-    return _rot(q_h_n, vx, vy, vz)
-
-
-def _rot(q: VecLike, vx: float, vy: float, vz: float) -> Vec3:
-    """``q ⊗ v ⊗ q*`` for a unit quaternion on scalars (v + 2w(u×v) + 2u×(u×v))."""
-    w, x, y, z = q
-    tx = 2.0 * (y * vz - z * vy)
-    ty = 2.0 * (z * vx - x * vz)
-    tz = 2.0 * (x * vy - y * vx)
-    return (
-        vx + w * tx + (y * tz - z * ty),
-        vy + w * ty + (z * tx - x * tz),
-        vz + w * tz + (x * ty - y * tx),
-    )
+    return rotate3(q_h_n, (vx, vy, vz))
 
 
 def initial_orientation(accel_s: VecLike, z_h: VecLike | None) -> Quat:
@@ -366,8 +354,8 @@ class StrutFilter:
         if side is Side.UPPER:
             of, osr = -of, -osr
         # --- Eq. 14: gyro relative rate S_N ω^gyro = ω_S − R_s_h R_h_n ω_N ---
-        vx, vy, vz = _rot((nw, nx, ny, nz), hx, hy, hz)  # node rate in H
-        vx, vy, vz = _rot((w, -x, -y, -z), vx, vy, vz)  # ... in S
+        vx, vy, vz = rotate3((nw, nx, ny, nz), (hx, hy, hz))  # node rate in H
+        vx, vy, vz = rotate3((w, -x, -y, -z), (vx, vy, vz))  # ... in S
         rx, ry, rz = gx - vx, gy - vy, gz - vz
         if self.odometry_memory > 0.0:
             # odometry parameters (ref. [57]): scale the forward and steering rows of Eq. 7 by

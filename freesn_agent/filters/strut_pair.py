@@ -20,10 +20,11 @@ from typing import Any
 from numpy.typing import NDArray
 
 from ..ids import Side
+from ..quat import rotate3
 from ..spec import SPEC, ModuleSpec
 from .common import Status, VecLike
 from .covariance import ContactError, Sym6, contact_error, strut_accuracy
-from .strut import Correction, StrutEstimate, StrutFilter, _rot, z_meas_h
+from .strut import Correction, StrutEstimate, StrutFilter, z_meas_h
 from .yaw import YawFilter, yaw_rate_input
 
 Quat = tuple[float, float, float, float]
@@ -169,8 +170,8 @@ class StrutFilters:
         # frames, so R_s_h of the lower node's H (q_h_s) stands in for the upper's
         gx, gy, gz = (float(c) for c in gyro_s)
         w, x, y, z = est.q_h_s
-        vx, vy, vz = _rot(up.q_h_n, *up.omega_n)  # upper node's rate in its H
-        vx, vy, vz = _rot((w, -x, -y, -z), vx, vy, vz)  # ... in S (up to a yaw)
+        vx, vy, vz = rotate3(up.q_h_n, up.omega_n)  # upper node's rate in its H
+        vx, vy, vz = rotate3((w, -x, -y, -z), (vx, vy, vz))  # ... in S (up to a yaw)
         u = yaw_rate_input(est.q_h_s, est.omega_go_s, (gx - vx, gy - vy, gz - vz))
         ye = self.yaw.update(u, dt, zf, zc)
         if ye.status is not Status.UNINITIALISED and math.isfinite(ye.yaw_diff):

@@ -48,20 +48,20 @@ def module_pose_errors(world: Any, est: Any) -> dict[str, tuple[float, float]]:
     for root in est.roots:
         names: list[str] = []
         p_est, q_est, p_true, q_true = [], [], [], []
-        for n, p in est.node_position.items():
-            if est.node_root.get(n) == root and n in nodes:
-                names.append(f"n{n}")
-                p_est.append(p)
-                q_est.append(est.node_orientation[n])
-                p_true.append(w.node_position(n))
-                q_true.append(w.q_w_n(n))
-        for s, p in est.strut_position.items():
-            if est.strut_root.get(s) == root and s in struts:
-                names.append(f"s{s}")
-                p_est.append(p)
-                q_est.append(est.strut_orientation[s])
-                p_true.append(w.strut_position(s))
-                q_true.append(w.q_w_s(s))
+        kinds = (
+            ("n", est.node_position, est.node_orientation, est.node_root, nodes,
+             w.node_position, w.q_w_n),
+            ("s", est.strut_position, est.strut_orientation, est.strut_root, struts,
+             w.strut_position, w.q_w_s),
+        )  # fmt: skip
+        for tag, pos, ori, roots, present, true_p, true_q in kinds:
+            for m, p in pos.items():
+                if roots.get(m) == root and m in present:
+                    names.append(f"{tag}{m}")
+                    p_est.append(p)
+                    q_est.append(ori[m])
+                    p_true.append(true_p(m))
+                    q_true.append(true_q(m))
         if not names:
             continue
         # truth expressed in H_r of the root node
