@@ -14,7 +14,8 @@ reference machine is shared), so ``numpy_over_onnxruntime`` is a same-run ratio.
   pose) or taking one chord step with its Jacobian (``chord``: steady state), as on a node;
   ``cold_iid_with_search``: the cold frames again with the residual search after the refinement
   (``freesn_agent.localizer.residual``: what ``refine = true`` runs on a node); ``twelve_arrays``:
-  cold frames of 12 arrays on a node, refinement without and with the search;
+  cold frames of 12 arrays on a node, refinement without and with the search; ``five_arrays``:
+  cold frames of 5 arrays, refined (onnxruntime);
 * ``cold_split``: where a cold one-array frame's time goes — features, network, post-processing
   (threshold, Eq. 3–5, NMS) and refinement, each timed alone on the same frames (onnxruntime),
   and the refinement's two parts: the start grid and the Levenberg–Marquardt iterations from its
@@ -205,6 +206,9 @@ def run() -> dict[str, Any]:
     loc.search = ResidualSearch(loc.refiner)
     s12 = _cpu(loc.locate, f12)
     out["twelve_arrays"] = {"refined": _stats(r12), "refined_and_search": _stats(s12)}
+    # ---- 5 arrays on a node (the network's 5-array frames above), cold frames, refined
+    loc.search = None
+    out["five_arrays"] = {"refined": _stats(_cpu(loc.locate, frames[400:]))}
     # ---- table-LM, for scale (one array)
     models = bl.Models(EVAL_VARIATION_SEED)
     ref = bl.hybrid_refiner(models.nominal)

@@ -134,7 +134,15 @@ AGENT_KEYS = {
 }
 RATES_KEYS = {"localizer_hz", "filter_hz", "report_hz", "heartbeat_s"}
 IDENTIFY_KEYS = {"bit_rate", "id_bits", "swing_height", "rest_height", "lifter_speed"}
-LOCALIZER_KEYS = {"model", "threshold", "backend", "refine", "response", "calibration"}
+LOCALIZER_KEYS = {
+    "model",
+    "threshold",
+    "backend",
+    "refine",
+    "response",
+    "calibration",
+    "pair_refit",
+}
 DEVICES = {"node": ("magnetometer", "imu"), "strut": ("imu", "wheels", "lifter")}
 
 

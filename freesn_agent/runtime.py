@@ -94,13 +94,19 @@ class AgentRuntime(ServiceShell):
         self.mag_stuck: Any = None  # node: stuck-sensor detector on the magnetometer path
         if cfg.kind == "node":
             from .localizer.calibration import StuckDetector
-            from .localizer.options import load_calibration, load_localizer, localizer_options
+            from .localizer.options import (
+                load_calibration,
+                load_localizer,
+                localizer_options,
+                with_pairs,
+            )
 
             opts = localizer_options(cfg)  # [localizer] backend/refine/response/calibration
             self.mag_calibration = load_calibration(cfg, opts)
             self.mag_stuck = StuckDetector()
             if localizer is None:
                 localizer = load_localizer(cfg, opts)
+            localizer = with_pairs(localizer, opts)  # a given one too ([localizer] pair_refit)
             self.core = NodeCore(
                 cfg.module_id, localizer, cfg.fmt, cfg.heartbeat_s, decode_unknown=False
             )

@@ -8,7 +8,8 @@ is everything around it, written once for every service:
 * **periodic loops** declared with :meth:`ServiceShell.every`, started by
   :meth:`~ServiceShell.start` in declaration order.  An iteration calls ``body(loop.time())``
   (the event loop's monotonic clock; the fake swarm runs the same code on a virtual-time loop),
-  flushes the core's outbox and sleeps until ``t0 + k * period`` (no drift).  An exception of
+  flushes the core's outbox and is called again at ``t0 + k * period`` (no drift; a timer
+  callback of the event loop, not a task: :class:`_LoopRun`).  An exception of
   the loop's ``recover`` types is counted in ``loop_errors`` and handed to its ``on_error``; the
   next iteration runs as scheduled.  Any other exception ends that loop (the watchdog then stops
   pinging, so the service manager restarts the service) and is re-raised by
@@ -141,7 +142,8 @@ class ServiceShell:
         #: exceptions of a loop's ``recover`` types raised by its body
         self.loop_errors = 0
         self.loops: list[LoopSpec] = []
-        self._tasks: list[asyncio.Task[None]] = []
+        self._tasks: list[asyncio.Task[None]] = []  # the watchdog
+        self._runs: list[_LoopRun] = []  # the periodic loops, in declaration order
         self._alive: dict[str, bool] = {}
         self._stopped: asyncio.Event | None = None
 
@@ -250,7 +252,7 @@ class ServiceShell:
         )
         for spec in self.loops:
             self._alive[spec.name] = False
-            self._tasks.append(asyncio.create_task(self._periodic(spec)))
+            self._runs.append(_LoopRun(self, spec, loop))
         iv = self.notifier.watchdog_interval
         if iv:
             self._tasks.append(asyncio.create_task(self._watchdog(iv)))
@@ -276,9 +278,12 @@ class ServiceShell:
         """``STOPPING=1``, cancel the loops, flush the core's outbox one last time, close the
         socket, :meth:`on_closed`.  Re-raises the first exception that ended a loop."""
         self.notifier.stopping()
+        for r in self._runs:
+            r.cancel()
         for t in self._tasks:
             t.cancel()
-        failure: BaseException | None = None
+        failure: BaseException | None = next((r.failure for r in self._runs if r.failure), None)
+        self._runs.clear()
         for t in self._tasks:
             try:
                 await t
@@ -306,37 +311,6 @@ class ServiceShell:
         return d
 
     # ------------------------------------------------------------------ loops
-    async def _periodic(self, spec: LoopSpec) -> None:
-        loop = asyncio.get_running_loop()
-        period = spec.period
-        nxt = loop.time()
-        while True:
-            try:
-                spec.body(loop.time())
-            except spec.recover as exc:
-                self.loop_errors += 1
-                if spec.on_error is not None:
-                    spec.on_error(spec.name, exc)
-            except Exception as exc:  # ends the loop: say so now, not at SIGTERM
-                log.error(
-                    "%s: loop %s ended: %s: %s; the watchdog stops pinging, so systemd "
-                    "restarts the service",
-                    self.name,
-                    spec.name,
-                    type(exc).__name__,
-                    exc,
-                )
-                raise
-            self._alive[spec.name] = True
-            self.flush()
-            nxt += period
-            delay = nxt - loop.time()
-            if spec.on_overrun is not None and delay < -period:
-                spec.on_overrun()  # skip the missed cycles
-                nxt = loop.time()
-                delay = 0.0
-            await asyncio.sleep(max(0.0, delay))
-
     async def _watchdog(self, interval: float) -> None:
         stalled: list[str] = []
         while True:
@@ -391,6 +365,66 @@ class ServiceShell:
         if ack is not None and isinstance(ev.message, pm.Command) and self.endpoint is not None:
             self.endpoint.ack(ev, ack.status, ack.detail)
         self.flush()
+
+
+class _LoopRun:
+    """One running loop of a service (:meth:`ServiceShell.every`) on the event loop's timer
+    callbacks: each iteration schedules the next with ``call_later`` — the arithmetic of
+    ``asyncio.sleep`` (``delay = t0 + k * period - now``), so the same wake-up times — instead
+    of a task awaiting a sleep, which costs a Task step and a Future per iteration (≈8 µs
+    against ≈4 µs here; a fig9 × 10 worker runs ~7,700 loop iterations a second).  A body
+    raising one of the loop's ``recover`` types is counted and handed to ``on_error``; any other
+    exception ends this loop only (:attr:`failure`, re-raised by :meth:`ServiceShell.close`)."""
+
+    __slots__ = ("_handle", "_loop", "_nxt", "_shell", "_spec", "failure")
+
+    def __init__(
+        self, shell: ServiceShell, spec: LoopSpec, loop: asyncio.AbstractEventLoop
+    ) -> None:
+        self._shell, self._spec, self._loop = shell, spec, loop
+        self.failure: Exception | None = None
+        self._nxt = loop.time()
+        self._handle: asyncio.Handle | None = loop.call_soon(self._iterate)
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+
+    def _iterate(self) -> None:
+        spec, shell, loop = self._spec, self._shell, self._loop
+        self._handle = None
+        try:
+            try:
+                spec.body(loop.time())
+            except spec.recover as exc:
+                shell.loop_errors += 1
+                if spec.on_error is not None:
+                    spec.on_error(spec.name, exc)
+            shell._alive[spec.name] = True
+            shell.flush()
+        except Exception as exc:  # ends the loop: say so now, not at SIGTERM
+            log.error(
+                "%s: loop %s ended: %s: %s; the watchdog stops pinging, so systemd "
+                "restarts the service",
+                shell.name,
+                spec.name,
+                type(exc).__name__,
+                exc,
+            )
+            self.failure = exc
+            return
+        period = spec.period
+        self._nxt += period
+        delay = self._nxt - loop.time()
+        if spec.on_overrun is not None and delay < -period:
+            spec.on_overrun()  # skip the missed cycles
+            self._nxt = loop.time()
+            delay = 0.0
+        if delay > 0.0:
+            self._handle = loop.call_later(delay, self._iterate)
+        else:  # due already: the next loop iteration, after the I/O ready now (as sleep(0))
+            self._handle = loop.call_soon(self._iterate)
 
 
 def _fmt_addr(addr: Any) -> str:

@@ -168,7 +168,7 @@ class StrutCore:
         dt = 0.01 if self._last_imu is None else now - self._last_imu
         self._last_imu = now
         self._imu_n += 1
-        still = float(np.max(np.abs(self.wheel_rate))) < 1e-3 and not any(
+        still = float(np.abs(self.wheel_rate).max()) < 1e-3 and not any(
             now < st.wheel_until or st.target is not None for st in self.sides.values()
         )
         if dt > 0.0:
@@ -277,6 +277,33 @@ class StrutCore:
         want = math.acos(max(-1.0, min(1.0, zz)))
         return abs(t - want) <= req.tolerance_rad
 
+    def _on_identify_request(self, now: float, msg: pm.IdentifyRequest) -> None:
+        """Answer every track of ``msg`` (the head and, aggregated (protocol 1.1), each of
+        ``more``, in that order) on each side that :meth:`fits` it: what handling
+        ``msg.split()`` one by one does, with the tilt and the sides' state taken once per
+        datagram (neither changes while it is handled; at fig9 × 10 a strut is sent ~130
+        tracks a round)."""
+        if msg.candidates and self.strut_id not in msg.candidates:
+            return
+        sides = [
+            s
+            for s in Side
+            if msg.sides & (1 << int(s))
+            and self.sides[s].node is None  # not already identified on a node
+            and self.can_capture(s)
+        ]
+        t = self.tilt() if sides else None
+        if t is None:
+            return
+        tol = msg.tolerance_rad
+        tracks = [(msg.request_id, msg.node, msg.z_est_h)]
+        tracks += [(i.request_id, i.node, i.z_est_h) for i in msg.more]
+        for request_id, node, z_est_h in tracks:
+            for side in sides:  # as fits(): the side's axis tilt against the track's
+                want = math.acos(max(-1.0, min(1.0, z_est_h[2] * side.z_sign)))
+                if abs(t - want) <= tol:
+                    self._start_encoding(now, side, request_id, node)
+
     def _start_encoding(
         self, now: float, side: Side, request_id: int, node: pm.ModuleId | None = None
     ) -> None:
@@ -313,20 +340,7 @@ class StrutCore:
         if isinstance(msg, CONTROL) and not may_control(src, self.coordinator):
             return self.health.refuse(src, msg)
         if isinstance(msg, pm.IdentifyRequest):
-            if msg.more:  # aggregated (protocol 1.1): every open track, one by one
-                for part in msg.split():
-                    self.on_message(now, src, part)
-                return None
-            if msg.candidates and self.strut_id not in msg.candidates:
-                return None
-            for side in Side:
-                if not msg.sides & (1 << int(side)):
-                    continue
-                st = self.sides[side]
-                if st.node is not None:
-                    continue  # already identified on a node
-                if self.fits(msg, side):
-                    self._start_encoding(now, side, msg.request_id, msg.node)
+            self._on_identify_request(now, msg)
             return None
         if isinstance(msg, pm.BitStreamStop):
             for side in Side if msg.side is None else (msg.side,):

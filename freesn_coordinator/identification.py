@@ -73,6 +73,11 @@ def _rotate_unit(
     return (ox / n, oy / n, oz / n)
 
 
+def _item(p: Pending) -> pm.IdentifyItem:
+    """Open track ``p`` as one entry of an aggregated request's ``more``."""
+    return pm.IdentifyItem(p.request_id, pm.ModuleId.node(p.node), p.track_id, p.z_est_h)
+
+
 def _chunks(items: list[Pending], n: int) -> list[list[Pending]]:
     return [items[i : i + n] for i in range(0, len(items), n)]
 
@@ -189,7 +194,12 @@ class Identifier:
         """Whether a round is due (open tracks, and the last round is old enough)."""
         return bool(self.pending) and now - self._last_round >= self.broadcast_interval
 
-    def _request(self, part: list[Pending]) -> pm.IdentifyRequest:
+    def _request(
+        self, part: list[Pending], items: dict[int, pm.IdentifyItem] | None = None
+    ) -> pm.IdentifyRequest:
+        """The request for ``part`` (its first track in the fields, the rest in ``more``);
+        ``items``: the round's :class:`~protocol.messages.IdentifyItem` per request id, built
+        once for every strut's requests (a validated item costs ~7 µs)."""
         head, more = part[0], part[1:]
         return pm.IdentifyRequest(
             request_id=head.request_id,
@@ -201,10 +211,7 @@ class Identifier:
             candidates=(),  # every receiver is a strut with a side not yet identified
             bit_rate_hz=self.bit_rate,
             frame_bits=self.frame_bits,
-            more=tuple(
-                pm.IdentifyItem(p.request_id, pm.ModuleId.node(p.node), p.track_id, p.z_est_h)
-                for p in more
-            ),
+            more=tuple(_item(p) if items is None else items[p.request_id] for p in more),
         )
 
     def round(
@@ -221,7 +228,8 @@ class Identifier:
         tracks = sorted(self.pending.values(), key=lambda p: (p.node, p.track_id))
         per = 1 + pm.MAX_MORE
         out: list[tuple[pm.ModuleId, pm.Message]] = []
-        shared = [self._request(part) for part in _chunks(tracks, per)]
+        items = {p.request_id: _item(p) for p in tracks}
+        shared = [self._request(part, items) for part in _chunks(tracks, per)]
         asks: list[tuple[pm.ModuleId, list[pm.IdentifyRequest]]] = []
         for s in struts:
             busy = self._answering(now, s) if s in encoding else set()
@@ -232,12 +240,15 @@ class Identifier:
                 continue
             mine = [p for p in tracks if p.request_id not in busy]
             self.not_reasked += len(tracks) - len(mine)
-            asks.append((pm.ModuleId.strut(s), [self._request(c) for c in _chunks(mine, per)]))
+            reqs = [self._request(c, items) for c in _chunks(mine, per)]
+            asks.append((pm.ModuleId.strut(s), reqs))
         for i in range(len(shared)):  # chunk by chunk, every strut (the order of one request)
             out += [(dst, reqs[i]) for dst, reqs in asks if i < len(reqs)]
         for node in sorted({p.node for p in tracks}):
             mine = [p for p in tracks if p.node == node]
-            out += [(pm.ModuleId.node(node), self._request(part)) for part in _chunks(mine, per)]
+            out += [
+                (pm.ModuleId.node(node), self._request(part, items)) for part in _chunks(mine, per)
+            ]
         for p in tracks:
             p.last_sent = now
             p.sent += 1

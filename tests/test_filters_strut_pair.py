@@ -109,3 +109,36 @@ def test_yaw_variance_from_the_azimuth_component_of_the_pull() -> None:
     assert yaw_variance(1e-5, z, contacts=((plain, z), (plain, z))) == pytest.approx(
         yaw_variance(1e-5, z)
     )
+
+
+@pytest.mark.parametrize("elevation_deg", [80.0, 89.0, 89.99])
+def test_paper_covariance_near_vertical_stays_psd_and_on_the_wire(elevation_deg: float) -> None:
+    """Eq. 12's covariance (``paper_attitude_covariance``) of a near-vertical strut whose
+    reference array is pulled by a neighbour 20° away: the pseudo-inverse amplifies the heading
+    part as 1/cos² of the elevation; every principal variance is capped at MAX_VAR, so the matrix
+    stays PSD and a StrutReport carrying it encodes (|entry| ≤ 10 rad² on the wire) — it once
+    reached 22.9 rad² and the strut's tick loop died on the encode."""
+    from freesn_agent.filters.covariance import MAX_VAR, paper_attitude_covariance, upper_triangle
+    from protocol import messages as pm
+    from protocol.codec import encode_payload
+
+    e = math.radians(elevation_deg)
+    z_h = (math.cos(e), 0.0, math.sin(e))
+    p_n = (0.0, 0.0, 1.0)
+    other = (math.sin(20 * DEG), 0.0, math.cos(20 * DEG))
+    ce = contact_error(p_n, [other], LEVEL)
+    assert ce.sigma_toward == pytest.approx(math.hypot(LOCALIZER_SIGMA, PULL_SLOPE * 40 * DEG))
+    p = np.array(paper_attitude_covariance(z_h, 0.02, contact=ce))
+    lam = np.linalg.eigvalsh(p)
+    assert lam.min() >= -1e-12 and lam.max() <= MAX_VAR * (1 + 1e-12)
+    assert np.allclose(p, p.T)
+    if elevation_deg < 85.0:  # far from vertical nothing is capped: the tilts are as given
+        assert p[0, 0] == pytest.approx(0.02**2, rel=1e-6) or p[1, 1] == pytest.approx(
+            0.02**2, rel=1e-6
+        )
+    msg = pm.StrutReport(
+        stamp_ns=1, ref_node=1, q_h_s=LEVEL, flags=0, magnet_height=(0.0, 0.0), yaw_diff=0.0,
+        attached=(1, 2), wheel_speed=(0.0, 0.0, 0.0, 0.0), done=(),
+        q_h_s_cov=upper_triangle(tuple(tuple(float(x) for x in r) for r in p)), yaw_var=None,
+    )  # fmt: skip
+    assert encode_payload(msg)

@@ -70,11 +70,14 @@ def test_shipped_model_has_gathers_and_records_its_conversion() -> None:
     assert ops.count("Gather") >= 12
     assert gather_permutations(m) == 0  # no one-hot MatMul left
     meta = read_metadata(SHIPPED)
-    conv = meta["converted"]
-    assert conv["rewrite"] == REWRITE and conv["matmuls_replaced"] == 12
-    assert conv["from_onnx_sha256"].startswith("68eaffaa")  # the file as trained (git history)
     side = json.loads(SHIPPED.with_suffix(".json").read_text())
-    assert side["converted"] == conv and side["weights_sha256"] == meta["weights_sha256"]
+    assert side["weights_sha256"] == meta["weights_sha256"]
+    conv = meta.get("converted")
+    if conv is not None:  # a graph trained with MatMuls and rewritten (.onnx_graph) records it
+        assert conv["rewrite"] == REWRITE and conv["matmuls_replaced"] == 12
+        assert side["converted"] == conv
+    else:  # exported with gathers (train.export_onnx, since the second retrain): nothing to undo
+        assert "converted" not in side and meta["train_config"]["width"] == 48
 
 
 def _random_result(width: int = 8, layers: int = 2) -> TrainResult:

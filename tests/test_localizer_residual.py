@@ -29,8 +29,20 @@ def loc() -> Localizer:
     return Localizer.load(threads=1)
 
 
-def _run(loc: Localizer, shipped: ResponseModel, d: Any) -> dict[str, Any]:
-    """(tp, fp, fn) and matched RMS before and after the search (nominal table), and counts."""
+def _weakest_dropped(det: Detections, r: np.ndarray) -> Detections:
+    """``det`` without its weakest array (smallest |b| at the sensor nearest it): a network miss
+    as the shipped networks make them at 12 arrays (weak arrays beside strong neighbours)."""
+    from freesn_agent.grid import grid
+
+    near = np.argmax(det.p_n @ grid().sites.T, axis=1)
+    keep = np.ones(len(det), dtype=bool)
+    keep[int(np.argmin(np.linalg.norm(np.nan_to_num(r[near]), axis=1)))] = False
+    return Detections(det.p_n[keep], det.score[keep], det.triangle[keep])
+
+
+def _run(loc: Localizer, shipped: ResponseModel, d: Any, hide: bool = False) -> dict[str, Any]:
+    """(tp, fp, fn) and matched RMS before and after the search (nominal table), and counts;
+    ``hide``: the network's weakest detection of each frame is dropped first (a planted miss)."""
     ref = bl.hybrid_refiner(shipped)
     srch = ResidualSearch(ref)
     before, after = [], []
@@ -40,6 +52,8 @@ def _run(loc: Localizer, shipped: ResponseModel, d: Any) -> dict[str, Any]:
         dead = d.dead[i]
         alive = bl.usable(r, dead)
         det = loc.locate(r, dead)
+        if hide and len(det) > 1:
+            det = _weakest_dropped(det, r)
         if len(det) == 0:
             before.append(det.p_n)
             after.append(det.p_n)
@@ -73,15 +87,17 @@ def test_search_settings_travel_in_the_response_file(shipped: ResponseModel) -> 
 def test_search_finds_the_arrays_the_network_misses_at_12(
     loc: Localizer, shipped: ResponseModel
 ) -> None:
-    """12 arrays on a node (unseen struts, new nodes): the network misses a few % of them."""
+    """12 arrays on a node (unseen struts, new nodes): the network misses a few % of them (the
+    first shipped network ≈ 3 %; the second none on these frames: its weakest detection of each
+    frame is dropped, as that network's misses were, so that there is something to find)."""
     with _icosahedral_positions():
         d = case(NOMINAL, 12, 40, 4801, (100, 101, 102), 1, 8, min_separation_deg=55.0)
-    m = _run(loc, shipped, d)
+    m = _run(loc, shipped, d, hide=True)
     tp0, fp0, fn0 = m["before"]
     tp1, fp1, fn1 = m["after"]
-    assert fn0 >= 5, m  # the shipped network does miss arrays here
+    assert fn0 >= 30, m  # a miss in (nearly) every frame
     # nominal table (the strut not identified yet): all but a few; none invented
-    assert fn1 <= 2 and fp1 == fp0 == 0 and tp1 == tp0 + fn0 - fn1, m
+    assert fn1 <= 0.1 * fn0 and fp1 == fp0 == 0 and tp1 == tp0 + fn0 - fn1, m
     assert m["rms_after"] < m["rms_before"], m  # the joint fit no longer pulls on the others
 
 

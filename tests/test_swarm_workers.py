@@ -29,6 +29,7 @@ class _Pipe:
 def _remote(layout: PortLayout) -> RemoteWorld:
     rw = RemoteWorld.__new__(RemoteWorld)  # no event loop: rows are flushed by hand
     rw.conn, rw.layout, rw._rows, rw._flush_armed = _Pipe(), layout, [], True
+    rw.snap, rw.messages = np.zeros(layout.size), 0
     return rw
 
 
@@ -99,6 +100,39 @@ def test_commands_reach_the_world_and_fields_follow_the_read_schedule(triangle: 
     assert srv.due_nodes(0.08) == []  # once per read
 
 
+def test_repeated_actuator_targets_are_not_resent_until_the_refresh(triangle: Swarm) -> None:
+    """A strut's act loop repeats its targets every 50 ms; the port sends a target only when it
+    changes, or again :data:`RESEND_S` of world time after it was last sent; the world ends
+    with the same targets as when every row was sent."""
+    from freesn_sim.swarm.workerproc import RESEND_S
+
+    w = triangle.world
+    lay = PortLayout(w.node_ids, w.strut_ids)
+    rw = _remote(lay)
+    s0 = w.strut_ids[0]
+    sp = RemoteStrutPort(rw, s0, StrutChips(0, s0))
+    sent: list[list[float]] = []
+    dt = 0.0625  # binary-exact world times
+    heights = [0.6e-3] * 6 + [0.95e-3] * 4 + [0.6e-3] * 30
+    for k, h in enumerate(heights):
+        rw.snap[0] = k * dt  # the snapshot's world time
+        sp.set_magnet_target(Side.LOWER, h)
+        sp.set_wheels(Side.UPPER, 0.0, 0.0)
+        rw.flush()
+        rw._flush_armed = True  # no event loop here: the test flushes
+    for msg in rw.conn.sent:
+        sent += np.frombuffer(msg[1:], dtype=np.float64).reshape(-1, 5).tolist()
+    mags = [(round(r[3] * 1e6), k) for k, r in enumerate(sent) if r[0] == OP_MAGNET]
+    wheels = [r for r in sent if r[0] == OP_WHEELS]
+    # changes go at once (0.6, 0.95 at step 6, 0.6 at step 10), then one refresh a RESEND_S
+    per = round(RESEND_S / dt)
+    want_h = [600, 950, 600] + [600] * ((len(heights) - 11) // per)
+    assert [h for h, _ in mags] == want_h
+    assert len(wheels) == 1 + (len(heights) - 1) // per
+    assert sp.commands_skipped == 2 * len(heights) - len(mags) - len(wheels)
+    assert rw.messages == len(rw.conn.sent) <= len(heights)
+
+
 def test_field_memo_follows_the_world_state(triangle: Swarm) -> None:
     """The memo's state key changes whenever a connector moves (wheels turn, a magnet lifts):
     memoised fields equal fresh evaluations, and a still world costs no evaluation."""
@@ -138,6 +172,22 @@ def test_assign_spreads_nodes_and_struts() -> None:
 
 
 @pytest.mark.slow
+def test_workers_write_their_profiles(tmp_path: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``FREESN_WORKER_PROFILE=DIR``: each worker runs under cProfile and leaves its profile."""
+    import pstats
+
+    from freesn_sim.swarm.workerproc import PROFILE_ENV
+
+    monkeypatch.setenv(PROFILE_ENV, str(tmp_path))
+    run_swarm(SwarmOptions(scenario="triangle", workers=2, duration=3.0, motions=False, seed=0))
+    profiles = sorted(p.name for p in tmp_path.iterdir())
+    assert profiles == ["worker-0.prof", "worker-1.prof"]
+    for name in profiles:  # the agents' loops ran under the profiler
+        st = pstats.Stats(str(tmp_path / name))
+        assert any(fn[2] == "on_imu" for fn in st.stats), name  # type: ignore[attr-defined]
+
+
+@pytest.mark.slow
 def test_triangle_in_two_worker_processes_is_identified() -> None:
     res: dict[str, Any] = run_swarm(
         SwarmOptions(scenario="triangle", workers=2, duration=50.0, motions=False, seed=0)
@@ -149,6 +199,8 @@ def test_triangle_in_two_worker_processes_is_identified() -> None:
     assert wk["n"] == 2 and all("error" not in p for p in wk["processes"])
     assert all(p["snapshots"] > 0.5 * wk["world_steps_expected"] for p in wk["processes"])
     assert wk["mag_reads_fraction"] > 0.8  # the nodes' 20 Hz loops ran in the workers
+    for p in wk["processes"]:  # repeated actuator targets held back; commands still went
+        assert p["command_messages"] > 0 and p["commands_skipped"] > 0
     d = res["datagrams"]
     assert d["sent"] > 1000 and d["unroutable"] == 0  # the agents' counters came back
     assert res["cpu_s_per_module_per_sim_s"] > 0

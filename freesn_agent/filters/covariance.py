@@ -200,6 +200,14 @@ def paper_attitude_covariance(
     k = np.linalg.pinv(a)
     p = k @ cov_b @ k.T
     p = 0.5 * (p + p.T)
+    # near vertical the pseudo-inverse amplifies the heading part without bound (1/cos² of the
+    # elevation, times a pulled contact's σ): cap every principal variance at MAX_VAR, the
+    # "not observed" value :func:`attitude_covariance` reports, so the matrix stays PSD and
+    # within the wire's range (StrutReport.q_h_s_cov, |entry| ≤ 10 rad²)
+    if np.trace(p) > MAX_VAR:  # λ_max ≤ trace (PSD): the eigen-decomposition only when it may bite
+        lam, vec = np.linalg.eigh(p)
+        if lam.max() > MAX_VAR:
+            p = (vec * np.clip(lam, 0.0, MAX_VAR)) @ vec.T
     return tuple((float(r[0]), float(r[1]), float(r[2])) for r in p)
 
 

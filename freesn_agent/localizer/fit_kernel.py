@@ -8,14 +8,24 @@ kernel keeps the *sensors last* everywhere ("structure of arrays"): directions c
 ``x, y, z`` of shape ``(n, s)`` (n arrays, s sensors), results go out as ``(3, …, n, s)``.
 
 The table (:class:`.response_model.ResponseModel`) is re-laid out once per model
-(:func:`kernel_of`, cached on the model): component-major, ``(3, n_gap · n_theta · W)`` float32
-with each θ row padded by its φ columns 0 and 1 (``W = n_phi + 2``), so the four corners of the
-cell whose first corner has flat index ``i`` are ``i, i + 1, i + W, i + W + 1`` — no wrap logic,
-one gather of 16 values (4 gap nodes × 4 corners) per sensor and component.  That costs one more
-copy of the table in memory (7.9 MB for the shipped one).  The start grid reads the table at its
-four fixed gaps (interpolated once, :meth:`FitKernel.slices`, 1.6 MB) cell-major instead — each
-cell's 4 gaps × 3 components in one row — because there one gather per cell corner serves all
-the grid's gaps (fewer cache lines: the start runs on a table the network has just evicted).
+(:func:`kernel_of`, cached on the model): ``(n_gap · n_theta · W, 3)`` float32 rows of
+``(B_x, B_y, B_z)`` with each θ row padded by its φ columns 0 and 1 (``W = n_phi + 2``), so the
+four corners of the cell whose first corner has flat index ``i`` are ``i, i + 1, i + W,
+i + W + 1`` — no wrap logic, one gather of 16 rows (4 gap nodes × 4 corners) per sensor, turned
+component-major for the arithmetic.  Whole rows rather than one gather per component: a frame's
+first lookup runs on a table the network has just evicted from the caches, and a row's three
+components share a cache line (a third of the lines; measured ≈ 3 % of a cold frame).  That
+costs one more copy of the table in memory (7.9 MB for the shipped one).  The start grid reads
+the table at its four fixed gaps (interpolated once, :meth:`FitKernel.slices`, 1.6 MB) with each
+cell's 4 gaps × 3 components in one row, so one gather per cell corner serves all the grid's
+gaps.
+
+Where the time goes (a cold one-array frame, ``bench/bench_localizer.py`` ``cold_split``): the
+LM's three field + Jacobian evaluations and its final field evaluation are ≈ 40 % of the
+refinement, its bookkeeping ≈ 25 %, the start grid ≈ 12 %.  Each evaluation is ≈ 60 numpy calls
+on arrays of 42–2,000 elements, so the cost is the calls, not the arithmetic: fusing them by
+broadcasting (the Jacobian's ``Σ D ⊗ E``, the gap and corner weights as one matrix) or laying the
+short axes out differently measured no faster here, and is not done.
 
 The interpolant is the one of :meth:`.ResponseModel.lookup` — bilinear in (θ, φ), cubic Hermite in
 the gap (:meth:`.ResponseModel._gap_weights`) — with the bilinear sums factored
@@ -46,7 +56,7 @@ class FitKernel:
         v = model.values  # (n_gap, n_theta, n_phi, 3) float32
         pad = np.concatenate([v, v[:, :, :2]], axis=2)  # φ columns 0, 1 again after the last
         self.width = model.n_phi + 2
-        self.table = np.ascontiguousarray(np.moveaxis(pad, -1, 0).reshape(3, -1))
+        self.table = np.ascontiguousarray(pad.reshape(-1, 3))  # cell-major, components adjacent
         self.gap_stride = model.n_theta * self.width
         self.corners = np.array([0, 1, self.width, self.width + 1])  # θ0φ0, θ0φ1, θ1φ0, θ1φ1
         self._slices: dict[tuple[float, ...], NDArray[np.float32]] = {}
@@ -81,7 +91,10 @@ class FitKernel:
         cell += ip
         base = (gi * self.gap_stride)[:, :, None] + self.corners  # (n, gap node, corner)
         idx = base[..., None] + cell[:, None, None, :]  # (n, 4, 4, s)
-        out: F64 = self.table.take(idx.ravel(), axis=1).reshape(3, n, 4, 4 * ns)
+        # one gather of whole (x, y, z) rows (a third of the cache lines of a per-component
+        # gather: a frame's first lookup runs on a table the network has just evicted), then
+        # component-major for the arithmetic
+        out: F64 = self.table.take(idx.ravel(), axis=0).T.reshape(3, n, 4, 4 * ns)
         return out
 
     # ------------------------------------------------------------------ LM kernel
@@ -163,8 +176,8 @@ class FitKernel:
         one row (one gather per cell corner reads them all)."""
         if gaps not in self._slices:
             gi, w = self.model._gap_weights(np.asarray(gaps, dtype=np.float64), False)
-            per = self.table.reshape(3, -1, self.gap_stride)  # (xyz, gap node, cell)
-            sl = np.einsum("gk,cgkp->pgc", w[:, 0], per[:, gi]).astype(np.float32)
+            per = self.table.reshape(-1, self.gap_stride, 3)  # (gap node, cell, xyz)
+            sl = np.einsum("gk,gkpc->pgc", w[:, 0], per[gi]).astype(np.float32)
             self._slices[gaps] = np.ascontiguousarray(sl).reshape(self.gap_stride, -1)
         return self._slices[gaps]
 
@@ -250,22 +263,87 @@ def expm_rows(w: F64) -> F64:
 
 def vehicle_rows(p: F64, heading: F64) -> F64:
     """``R_n_v (k, 3, 3)`` of arrays at unit vectors ``p (k, 3)`` with headings ``(k,)`` rad:
-    x = cos ψ n + sin ψ e, y = p × x, z = p (:func:`basis_rows`)."""
-    n, e = basis_rows(p)
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    R = np.empty((len(p), 3, 3))
-    R[:, :, 0] = c * n + s * e
-    R[:, :, 1] = s * n - c * e
-    R[:, :, 2] = p
-    return R
+    x = cos ψ n + sin ψ e, y = p × x = sin ψ n − cos ψ e, z = p (:func:`basis_rows`); plain
+    Python per row, as :func:`expm_rows`."""
+    rows = []
+    hs = np.asarray(heading, dtype=np.float64)
+    for (x, y, z), h in zip(p.tolist(), hs.tolist(), strict=True):
+        if abs(z) > 1.0 - 1e-12:  # a pole: the reference turns to x
+            n, e = basis_ref_rows(p)
+            cv, sv = np.cos(hs)[:, None], np.sin(hs)[:, None]
+            R = np.empty((len(p), 3, 3))
+            R[:, :, 0] = cv * n + sv * e
+            R[:, :, 1] = sv * n - cv * e
+            R[:, :, 2] = p
+            return R
+        nx, ny, nz = -z * x, -z * y, 1.0 - z * z
+        inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
+        nx, ny, nz, ex, ey = nx * inv, ny * inv, nz * inv, -y * inv, x * inv
+        c, s = math.cos(h), math.sin(h)
+        rows.append(
+            (
+                (c * nx + s * ex, s * nx - c * ex, x),
+                (c * ny + s * ey, s * ny - c * ey, y),
+                (c * nz, s * nz, z),
+            )
+        )
+    return np.array(rows).reshape(len(p), 3, 3)
 
 
 def heading_rows(p: F64, x: F64) -> F64:
     """Heading (rad, ``(k,)``) of vehicle x axes ``x (k, 3)`` at ``p (k, 3)``
-    (:func:`~freesn_agent.frames.heading_of` with :func:`basis_rows`)."""
-    n, e = basis_rows(p)
-    out: F64 = np.arctan2((x * e).sum(axis=1), (x * n).sum(axis=1))
-    return out
+    (:func:`~freesn_agent.frames.heading_of` with :func:`basis_rows`): ``atan2(x · e, x · n)``,
+    plain Python per row (east is ``(−p_y, p_x, 0)/|·|``, north ``(−p_z p_x, −p_z p_y,
+    1 − p_z²)/|·|``, the same norm)."""
+    out = []
+    for (px, py, pz), (xx, xy, xz) in zip(p.tolist(), x.tolist(), strict=True):
+        if abs(pz) > 1.0 - 1e-12:  # a pole: the reference turns to x
+            n, e = basis_ref_rows(p)
+            vec: F64 = np.arctan2((x * e).sum(axis=1), (x * n).sum(axis=1))
+            return vec
+        # the common factor 1/|·| of n and e cancels in atan2
+        out.append(math.atan2(xy * px - xx * py, xz * (1.0 - pz * pz) - pz * (xx * px + xy * py)))
+    return np.array(out)
+
+
+def frame_rows(p: F64) -> F64:
+    """``[n e p] (k, 3, 3)``: the columns north, east (:func:`basis_rows`) and ``p`` of unit
+    vectors ``p (k, 3)``, plain Python per row."""
+    rows = []
+    for x, y, z in p.tolist():
+        if abs(z) > 1.0 - 1e-12:
+            n, e = basis_ref_rows(p)
+            out: F64 = np.stack([n, e, p], axis=2)
+            return out
+        nx, ny, nz = -z * x, -z * y, 1.0 - z * z
+        inv = 1.0 / math.sqrt(nx * nx + ny * ny + nz * nz)
+        rows.append(((nx * inv, -y * inv, x), (ny * inv, x * inv, y), (nz * inv, 0.0, z)))
+    return np.array(rows)
+
+
+def rotate_step(R: F64, w: tuple[float, float, float]) -> F64:
+    """``R Exp(w)`` for one rotation ``R (1, 3, 3)`` and a rotation vector ``w`` (rad):
+    :func:`expm_rows` and the product in plain Python (the LM's step for one array)."""
+    x, y, z = w
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    e00, e01, e02 = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
+    e10, e11, e12 = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
+    e20, e21, e22 = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+    rows = []
+    for r0, r1, r2 in R[0].tolist():
+        rows.append(
+            (
+                r0 * e00 + r1 * e10 + r2 * e20,
+                r0 * e01 + r1 * e11 + r2 * e21,
+                r0 * e02 + r1 * e12 + r2 * e22,
+            )
+        )
+    return np.array([rows])
 
 
 def basis_rows(p: F64) -> tuple[F64, F64]:

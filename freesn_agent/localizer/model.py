@@ -18,6 +18,13 @@ arrays leave over; ``strut_tables=`` (:mod:`.strut_tables`) refines an identifie
 with that strut's calibrated table (the node tells the localizer its tracks' identities with
 :meth:`Localizer.identify`).
 
+**Close pairs** (``pairs=``, :mod:`.pairs`): without the refiner, a frame with two detections
+closer than ``pair_deg`` (65°) gets a joint physics fit of its arrays, and the arrays of such a
+pair take the fitted ``p_n`` where the fit holds — against the network's error along the line
+between two close arrays (issue 13).  Off in :meth:`Localizer.load` (the lab measures the network
+alone through it); on in the node agent (``[localizer] pair_refit``, default true:
+:func:`.options.load_localizer`, :func:`.options.with_pairs`).
+
 The model file carries its metadata as JSON in the ONNX ``metadata_props`` under the key
 :data:`META_KEY` (normalisation, grid digest, training-set description, seed, metrics, a sha256 of
 the weights); ``models/localizer.json`` next to it repeats that and adds the sha256 of the ONNX
@@ -41,6 +48,7 @@ from numpy.typing import ArrayLike, NDArray
 from ..errors import ConfigError
 from ..grid import grid
 from .features import N_FEATURES, Normalisation, check_mask, check_readings, features
+from .pairs import PairRefit
 from .postprocess import DEFAULT_MIN_ANGLE, DEFAULT_THRESHOLD, Detections, decode
 
 F64 = NDArray[np.float64]
@@ -218,6 +226,7 @@ class Localizer:
     search: Any = None  # a .residual.ResidualSearch (needs the refiner), or None
     strut_tables: Any = None  # a .strut_tables.StrutTables, or None: the refiner's model
     identities: tuple[Any, ...] = ()  # (p_n (3,), strut_id, side) of identified tracks
+    pairs: PairRefit | None = None  # close-pair refit (.pairs) when there is no refiner
 
     @classmethod
     def load(
@@ -231,6 +240,7 @@ class Localizer:
         refiner: Any = None,
         search: Any = None,
         strut_tables: Any = None,
+        pair_deg: float = 0.0,
     ) -> Localizer:
         """Load ``path`` (default: the shipped model) on ``backend`` with ``threads`` threads.
 
@@ -238,6 +248,9 @@ class Localizer:
         :mod:`.postprocess` says why not).  When a sidecar ``<path>.json`` exists and
         ``check_sidecar``, its ``onnx_sha256`` must match the file.
         ``threads`` applies to onnxruntime (numpy: set ``OPENBLAS_NUM_THREADS``).
+        ``pair_deg`` > 0: refit arrays closer than this (deg) when there is no ``refiner``
+        (:mod:`.pairs`, 65° the agent's; the shipped response model, loaded on first use);
+        0 (default): the network alone.
         """
         p = Path(path) if path is not None else default_model_path()
         if not p.is_file():
@@ -274,6 +287,7 @@ class Localizer:
             refiner=refiner,
             search=search,
             strut_tables=strut_tables,
+            pairs=PairRefit(pair_deg=pair_deg) if pair_deg > 0.0 and refiner is None else None,
         )
 
     @property
@@ -311,7 +325,9 @@ class Localizer:
         self.identities = tuple(identities)
 
     def _refine(self, r: F64, alive: NDArray[np.bool_], det: Detections) -> Detections:
-        if self.refiner is None or len(det) == 0:
+        if self.refiner is None:
+            return det if self.pairs is None or len(det) < 2 else self.pairs.apply(r, alive, det)
+        if len(det) == 0:
             return det
         models = None
         if self.strut_tables is not None and self.identities:

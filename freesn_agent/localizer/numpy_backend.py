@@ -261,13 +261,25 @@ class NumpyGraph:
             left: list[tuple[int, Array]] = at["left"]
             xin = arg(0)
 
+            # gather j of the sum reads row rows[:, j] of block blocks[j] of y: one flat index
+            # into y's (triangle, block) rows per term, (terms, triangles)
+            flat = np.ascontiguousarray((rows * nb + blocks).T)
+            width = w.shape[1] // nb
+
             def graph_conv(env: dict[str, Array]) -> None:
                 h = xin(env)
                 y = np.matmul(h, w)
-                y4 = y.reshape(*y.shape[:-1], nb, w.shape[1] // nb)
-                acc = y4[..., rows, blocks, :].sum(axis=-2)
-                for j, a in left:
-                    acc += np.matmul(a, y4[..., j, :])
+                yb = y.reshape(*y.shape[:-2], -1, width)  # (…, triangle · block, width)
+                g = yb.take(flat, axis=-2)  # (…, terms, triangles, width)
+                # the terms added one by one (a strided sum over the short terms axis costs
+                # 2-3x the adds; the same order, the same float32 numbers)
+                acc = g[..., 0, :, :] + g[..., 1, :, :] if len(flat) > 1 else g[..., 0, :, :].copy()
+                for t in range(2, len(flat)):
+                    acc += g[..., t, :, :]
+                if left:
+                    y4 = y.reshape(*y.shape[:-1], nb, width)
+                    for j, a in left:
+                        acc += np.matmul(a, y4[..., j, :])
                 env[out] = acc
 
             return graph_conv

@@ -7,6 +7,7 @@
     refine = false          # physics refinement after the network (.refine), the residual
                             # search for missed arrays (.residual) and per-strut tables
     response = ""           # response model for `refine` ("" = the shipped models/response.npz)
+    pair_refit = true       # without `refine`: refit arrays closer than 65° to another (.pairs)
     calibration = ""        # magnetometer offsets file ("" = node-<id>.magcal.json, see below)
 
 The keys are in :data:`freesn_agent.config.LOCALIZER_KEYS` (the TOML checker refuses others);
@@ -17,6 +18,13 @@ their values are checked here, when the agent starts (:func:`localizer_options`)
 With ``refine``, an identified strut's array is refined with that strut's calibrated table when
 the state directory holds one (``<state dir>/struts/strut-<id>-<lower|upper>.npz``,
 :mod:`.strut_tables`; :func:`strut_tables_dir`), with the nominal ``response`` otherwise.
+
+``pair_refit`` (:mod:`.pairs`, issue 13): without ``refine``, a frame with two arrays closer than
+65° gets a joint physics fit on ``response``, and those arrays take the fit where it holds — the
+network's error along the line between two close arrays; with warm starts ≈1 ms of CPU per
+such frame here, network included (≈0.25 ms without).
+A localizer handed to the agent (the simulated swarm's shared model) gets it too
+(:func:`with_pairs`).
 
 ``calibration`` (:mod:`.calibration`, written by ``freesn calibrate node``): the default file is
 ``node-<id>.magcal.json`` in the agent's state directory — the directory of ``agent.epoch_file``
@@ -45,6 +53,7 @@ class LocalizerOptions:
     response: str = ""
     calibration: str = ""
     config_dir: Path | None = None
+    pair_refit: bool = True
 
 
 def parse_options(table: dict[str, Any], src: str, config_dir: Path | None) -> LocalizerOptions:
@@ -56,6 +65,7 @@ def parse_options(table: dict[str, Any], src: str, config_dir: Path | None) -> L
         response=v.string(table.get("response", ""), "localizer.response"),
         calibration=v.string(table.get("calibration", ""), "localizer.calibration"),
         config_dir=config_dir,
+        pair_refit=v.boolean(table.get("pair_refit", True), "localizer.pair_refit"),
     )
 
 
@@ -118,8 +128,27 @@ def load_calibration(cfg: Any, opts: LocalizerOptions) -> Any:
     return MagCalibration.load(path)
 
 
+def with_pairs(localizer: Any, opts: LocalizerOptions) -> Any:
+    """``localizer`` with the close-pair refit of ``pair_refit`` (:mod:`.pairs`): a copy sharing
+    its engine when it is a :class:`~.model.Localizer` without refiner or pair stage (the one
+    given is not changed: the simulated swarm shares one between nodes), else as it is."""
+    from dataclasses import replace as _replace
+
+    from .model import Localizer
+    from .pairs import PairRefit
+
+    if not opts.pair_refit or not isinstance(localizer, Localizer):
+        return localizer
+    if localizer.refiner is not None or localizer.pairs is not None:
+        return localizer
+    resp = _resolve(opts.response, opts.config_dir) if opts.response else None
+    # warm starts (as refine's): the copy belongs to one node's frame stream
+    return _replace(localizer, pairs=PairRefit(response=resp, warm_deg=3.0))
+
+
 def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
-    """The node's :class:`~.model.Localizer` (``model``, ``threshold``, ``backend``, ``refine``)."""
+    """The node's :class:`~.model.Localizer` (``model``, ``threshold``, ``backend``, ``refine``,
+    ``pair_refit``)."""
     from .model import Localizer
 
     refiner = search = tables = None
@@ -143,7 +172,7 @@ def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
         tables = StrutTables(
             strut_tables_dir(cfg, opts), correction=None if node is None else node.correction
         )
-    return Localizer.load(
+    loc = Localizer.load(
         cfg.localizer_model or None,
         threshold=cfg.localizer_threshold,
         backend=opts.backend,
@@ -151,3 +180,4 @@ def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
         search=search,
         strut_tables=tables,
     )
+    return with_pairs(loc, opts)

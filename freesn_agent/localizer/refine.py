@@ -22,7 +22,11 @@ a fit of the field model to the 42 readings can do better *when the model holds*
    sensors must stay below :attr:`RefineSettings.max_rms` and the fit must stay within
    :attr:`RefineSettings.max_move_deg` of the network's answer (and inside the table's gap range);
    otherwise the network's ``p_n`` is kept — the model does not hold there (a shell that saturates
-   differently, an array knocked out of its holder, an uncalibrated sensor offset …).
+   differently, an array knocked out of its holder, an uncalibrated sensor offset …);
+4. **refits** a frame with rejected arrays once (:mod:`.refit`): without the few sensors whose
+   residual is an outlier (a stuck chip the detector has not flagged) and with more iterations
+   (a network answer ≈ 5° off), judged by stricter limits of its own; more outliers than a node
+   has faulty chips, and the fallback stands.
 
 On a frame stream (``warm_deg > 0``, the agent's setting) a detection within ``warm_deg`` of the
 previous frame's accepted fit starts from it, without the grid, for ``warm_iter`` iterations; when
@@ -41,8 +45,9 @@ elements, so the inner loop is written for the call count: one fused field + Jac
 (component-major: a numpy call whose innermost axis is 3 or 4 long costs several times one over
 the 42 sensors), residual rows numbered component-major so the Jacobian is one gather, ``take``
 for gathers, LAPACK's gesv without numpy's wrapper, plain Python for the per-array 3 × 3 maths
-(:func:`.fit_kernel.basis_rows`, :func:`.fit_kernel.expm_rows`); the start grid finds each
-sensor's θ cell once (it does not depend on the heading).
+(:func:`.fit_kernel.vehicle_rows`, :func:`.fit_kernel.rotate_step`, …), what depends on the
+usable axes alone computed once per mask (:meth:`Refiner._plan`); the start grid
+(:mod:`.start_grid`) finds each sensor's θ cell once (it does not depend on the heading).
 """
 
 from __future__ import annotations
@@ -57,15 +62,17 @@ from numpy.typing import NDArray
 
 from ..frames import frames
 from ..grid import grid
-from .fit_kernel import basis_rows as _basis
 from .fit_kernel import clip_inplace as _clip
 from .fit_kernel import expm_rows as _expm
 from .fit_kernel import heading_rows as _heading
 from .fit_kernel import kernel_of
+from .fit_kernel import rotate_step as _rotate_step
 from .fit_kernel import solve_small as _solve
 from .fit_kernel import vehicle_rows as _vehicle
 from .postprocess import Detections
+from .refit import refit
 from .response_model import ResponseModel
+from .start_grid import StartGrid
 
 F64 = NDArray[np.float64]
 B64 = NDArray[np.bool_]
@@ -75,6 +82,8 @@ B64 = NDArray[np.bool_]
 _CAP = 10.0
 #: a step below these (rad: the tilts ω_x, ω_y, the heading ω_z) has converged
 _CONVERGED = np.array([1e-4, 1e-4, 1e-3])
+#: :func:`_groups`' mask when one model serves every array (never indexed)
+_ALL = np.zeros(0, dtype=bool)
 
 
 @dataclass(frozen=True)
@@ -98,6 +107,13 @@ class RefineSettings:
     warm_deg: float = 0.0  # > 0: start from the previous frame's fit within this (tracking)
     warm_iter: int = 1  # LM iterations from a warm start …
     chord_frames: int = 10  # … then up to this many frames of one chord step each (its Jacobian)
+    # the robust second fit of rejected arrays (:mod:`.refit`; 0 iterations: none); defaults
+    # as the lab chose them (``freesn_lab.localizer.refit_select``, ``meta["refit_selection"]``)
+    refit_iter: int = 10  # LM iterations of the refit
+    refit_outlier: float = 30.0  # σ: a sensor near the array beyond this is left out …
+    refit_drop: int = 3  # … at most this many per array (more: the model does not hold)
+    refit_move_deg: float = 10.0  # the refit's move limit from the network's answer …
+    refit_max_rms: float = 3.0  # … and its residual limit (a second look: stricter than max_rms)
 
     @classmethod
     def from_meta(cls, meta: dict[str, Any]) -> RefineSettings:
@@ -112,11 +128,6 @@ class RefineSettings:
         out = asdict(self)
         out["gaps_mm"] = list(self.gaps_mm)
         return out
-
-
-#: the start grid: headings (rad), ``[cos sin; sin −cos]`` per heading ``(2h, 2)``,
-#: ``M (h, 3, 3)`` with ``[n e p] M = R_n_v``, gaps (m)
-_Grid = tuple[F64, F64, F64, tuple[float, ...]]
 
 
 @dataclass
@@ -148,10 +159,12 @@ def _rot(fit: Fit) -> F64:
 
 
 def _groups(models: Sequence[ResponseModel]) -> list[tuple[ResponseModel, B64]]:
-    """Arrays sharing a response model: ``[(model, mask)]``."""
+    """Arrays sharing a response model: ``[(model, mask)]``; one model for every array (the
+    usual case) gives ``[(model, empty mask)]`` — the callers then take all arrays at once."""
+    m0 = models[0]
+    if all(m is m0 for m in models):
+        return [(m0, _ALL)]
     ids = [id(m) for m in models]
-    if all(i == ids[0] for i in ids):
-        return [(models[0], np.ones(len(ids), dtype=bool))]
     out = []
     for i in dict.fromkeys(ids):
         sel = np.array([j == i for j in ids])
@@ -183,9 +196,9 @@ class Refiner:
         self._cos_near = math.cos(math.radians(s.near_deg))
         mm = s.max_move_deg  # may be ∞ (no limit)
         self._cos_move = math.cos(math.radians(mm)) if mm < 180.0 else -math.inf
-        self._e2_cap = (10.0 * s.huber) ** 2
-        self._grids: dict[bool, _Grid] = {}
+        self._starts = StartGrid(s, self.sites, self.R_m_n, self._noise)
         self._offsets: dict[int, NDArray[np.int64]] = {}
+        self._plans: dict[tuple[bytes, int], tuple[Any, ...]] = {}  # :meth:`_plan`
         self.last: Fit | None = None  # diagnostics of the last refine() call
         self._prev: Fit | None = None  # accepted fits of the last call (warm starts)
         self._prev_models: list[int] = []  # id() of their response models
@@ -268,56 +281,8 @@ class Refiner:
     def _start(
         self, meas: F64, use: B64, p0: F64, models: Sequence[ResponseModel]
     ) -> tuple[F64, F64]:
-        """Best (heading, gap) per array on the start grid, judged on its near sensors.
-
-        A sensor's polar angle in the array frame is ``arccos(s · p)`` under every heading, so its
-        θ cell is found once; only φ turns with the heading (:meth:`.FitKernel.start_field`)."""
-        s = self.settings
-        hs, CS, M, gaps = self._grid(all(m.fold for m in models))
-        nh = len(hs)
-        n_, e_ = _basis(p0)
-        F = np.stack([n_, e_, p0], axis=2)  # (k, 3, 3) columns north, east, p
-        ng = len(gaps)
-        out_h, out_g = np.empty(len(p0)), np.empty(len(p0))
-        for j, p in enumerate(p0):
-            near = np.flatnonzero((self.sites @ p) > self._cos_near)
-            kern = kernel_of(models[j])
-            abz = F[j].T @ self._sites_t.take(near, axis=1)  # s·n, s·e, s·p  (3, c)
-            it, ft = kern.theta(abz[2])
-            # x_V = cos H n + sin H e, y_V = p × x_V = sin H n − cos H e:  (2h, c)
-            vxy = CS @ abz[:2]
-            bv = kern.start_field(it, ft, vxy[:nh], vxy[nh:], gaps)  # (h, c, g, 3) array frames
-            # to the sensor frames: Q = R_m_n [n e p] M_H  (h, c, 3, 3)
-            Q = np.matmul(np.matmul(self.R_m_n.take(near, axis=0), F[j])[None], M[:, None])
-            fs = np.matmul(bv, np.swapaxes(Q, -1, -2))  # (h, c, g, 3)
-            sig2 = self._noise + (s.rel_error**2) * (fs * fs).sum(axis=-1, keepdims=True)
-            e2 = np.minimum((fs - meas.take(near, axis=0)[:, None]) ** 2 / sig2, self._e2_cap)
-            e2 *= use.take(near, axis=0)[:, None]  # robust, usable axes only
-            best = int(np.argmin(e2.sum(axis=(1, 3)).ravel()))
-            out_h[j], out_g[j] = hs[best // ng], gaps[best % ng]
-        return out_h, out_g
-
-    def _grid(self, symmetric: bool) -> _Grid:
-        """The start grid (cached): headings ``(h,)`` rad, ``CS (2h, 2)`` mapping a sensor's
-        ``(s·n, s·e)`` to its ``x_V`` (rows ``:h``) and ``y_V`` (rows ``h:``) components,
-        ``M (h, 3, 3)`` and the gaps (m) — over 180° for a symmetric table; every heading with
-        every gap."""
-        if symmetric not in self._grids:
-            s = self.settings
-            nh = s.headings if symmetric else 2 * s.headings
-            hs: F64 = np.arange(nh, dtype=np.float64) * (
-                (math.pi if symmetric else 2 * math.pi) / nh
-            )
-            gaps = tuple(g * 1e-3 for g in s.gaps_mm)
-            c, sn = np.cos(hs), np.sin(hs)
-            CS = np.concatenate([np.stack([c, sn], 1), np.stack([sn, -c], 1)])  # (2h, 2)
-            M = np.zeros((nh, 3, 3))  # [n e p] M = R_n_v: x = cos H n + sin H e, y = p × x
-            M[:, 0, 0] = np.cos(hs)
-            M[:, 1, 1] = -np.cos(hs)
-            M[:, 1, 0] = M[:, 0, 1] = np.sin(hs)
-            M[:, 2, 2] = 1.0
-            self._grids[symmetric] = (hs, CS, M, gaps)
-        return self._grids[symmetric]
+        """Best (heading, gap) per array on the start grid (:class:`.start_grid.StartGrid`)."""
+        return self._starts.best(meas, use, p0, models)
 
     def fit(
         self,
@@ -352,11 +317,15 @@ class Refiner:
             # a start spoiled by a neighbour's field: start those arrays again on the readings
             # minus the other arrays' fitted fields, then fit everything again
             others = self._field(_rot(fit), fit.gap, mods)  # (k, 42, 3) node frame
-            for j in np.flatnonzero(bad):
-                rest = others.sum(axis=0) - others[j] + self._bg(fit.background)
-                clean = meas - np.matmul(self.R_m_n, rest[..., None])[..., 0]
-                hj, gj = self._start(clean, use, fit.p_n[j : j + 1], [mods[j]])
-                fit.heading[j], fit.gap[j] = hj[0], gj[0]
+            jb = np.flatnonzero(bad)
+            rest = others.sum(axis=0) - others[jb] + self._bg(fit.background)  # (b, 42, 3)
+            clean = meas - np.matmul(self.R_m_n, rest[..., None])[..., 0]  # per bad array
+            for fold in (True, False):  # one start grid per table kind, as for one array
+                sel = [i for i, j in enumerate(jb.tolist()) if mods[j].fold == fold]
+                if sel:
+                    js = jb[sel]
+                    hj, gj = self._start(clean[sel], use, fit.p_n[js], [mods[j] for j in js])
+                    fit.heading[js], fit.gap[js] = hj, gj
             R1 = _vehicle(fit.p_n, fit.heading)
             again = self._lm(meas, use, R1, fit.gap, mods, n_iter)
             if again.cost < fit.cost:
@@ -399,16 +368,8 @@ class Refiner:
         R = R0
         gap = np.minimum(np.maximum(np.asarray(gap0, dtype=np.float64), 0.0), gmax)
         u = np.zeros(3)
-        rows = np.flatnonzero(use.T.ravel())  # c · 42 + s
-        sens = rows % 42
+        rows, sens, noise_r, jidx, Jr0, n_use = self._plan(use, k)
         meas_r = meas.T.ravel().take(rows)
-        noise_r = self._noise_t.take(rows)
-        nr = len(rows)
-        # gather of the Jacobian rows (a, q) × (c, s) from _field_grad's (3, 5, k, 42) block
-        col = (rows // 42) * (5 * k * 42) + sens
-        jidx = self._jac_offsets(k)[:, None] + col  # (4k, rows)
-        Jr0 = np.empty((4 * k + 3, nr))
-        Jr0[4 * k :] = self._du.take(rows, axis=1)  # ∂b_s/∂u
         eps2, c_h = s.rel_error**2, s.huber
         lam = 1e-3
         best: tuple[Any, ...] | None = None  # cost, R, gap, u, J, r, w, J not normalised, pred
@@ -422,8 +383,9 @@ class Refiner:
                 G = self._field_grad(R, gap, mods)
                 bs = G[:, 4, 0] if k == 1 else G[:, 4].sum(axis=1)
             pred = bs.ravel() + u @ self._du  # (126,) component-major
-            P = pred.reshape(3, 42)
-            mag2 = np.einsum("ij,ij->j", P, P)  # |B̂|² per sensor
+            pp = pred * pred
+            mag2 = pp[:42] + pp[42:84]
+            mag2 += pp[84:]  # |B̂|² per sensor
             sig = np.sqrt(noise_r + eps2 * mag2.take(sens))
             r = (pred.take(rows) - meas_r) / sig
             a = np.abs(r)
@@ -462,7 +424,7 @@ class Refiner:
                 ]
                 if abs(w1[0]) < 1e-4 and abs(w1[1]) < 1e-4 and abs(w1[2]) < 1e-3:
                     final = True
-                R = np.matmul(best[1], _expm(np.array([w1])))
+                R = _rotate_step(best[1], (w1[0], w1[1], w1[2]))
                 gap = np.array([min(max(float(best[2][0]) + d3 * 1e-3, 0.0), gmax)])
             else:
                 dx = delta[: 4 * k].reshape(k, 4)
@@ -476,10 +438,31 @@ class Refiner:
         assert best is not None
         cost, R, gap, u, _J, r, _w, Jr, pred = best
         p = R[:, :, 2].copy()
-        fit = Fit(p, _heading(p, R[:, :, 0]), gap, u, self._rms_near(p, r, sens, use), cost, it)
+        fit = Fit(p, _heading(p, R[:, :, 0]), gap, u, self._rms_near(p, r, sens, n_use), cost, it)
         fit.jac, fit.jac_rows, fit.jac_p, fit.R = Jr, rows, p, R
         fit.pred = pred.reshape(3, 42).T
         return fit
+
+    def _plan(self, use: B64, k: int) -> tuple[Any, ...]:
+        """What the LM derives from the usable axes ``use (42, 3)`` alone, for ``k`` arrays
+        (cached: a node's mask rarely changes): the residual rows (usable axes numbered
+        component-major ``c · 42 + s``), their sensors, noise variances, the gather indices of the
+        Jacobian rows ``(4k, rows)`` into :meth:`_field_grad`'s ``(3, 5, k, 42)`` block, the
+        Jacobian template with the background rows ``∂b_s/∂u`` filled, usable axes per sensor."""
+        key = (use.tobytes(), k)
+        plan = self._plans.get(key)
+        if plan is None:
+            rows = np.flatnonzero(use.T.ravel())  # c · 42 + s
+            sens = rows % 42
+            col = (rows // 42) * (5 * k * 42) + sens
+            jidx = self._jac_offsets(k)[:, None] + col  # (4k, rows): (a, q) × (c, s)
+            Jr0 = np.empty((4 * k + 3, len(rows)))
+            Jr0[4 * k :] = self._du.take(rows, axis=1)  # ∂b_s/∂u
+            plan = (rows, sens, self._noise_t.take(rows), jidx, Jr0, use.sum(axis=1))
+            if len(self._plans) >= 32:
+                self._plans.clear()
+            self._plans[key] = plan
+        return plan
 
     def _jac_offsets(self, k: int) -> NDArray[np.int64]:
         """Offsets ``(4k,)`` of the Jacobian column (array a, parameter q), ordered a · 4 + q, in
@@ -490,27 +473,29 @@ class Refiner:
             self._offsets[k] = out
         return out
 
-    def _rms_near(self, p: F64, r: F64, sens: NDArray[np.int64], use: B64) -> F64:
-        """Per array: RMS of the (capped) normalised residuals ``r`` on its near sensors."""
+    def _rms_near(self, p: F64, r: F64, sens: NDArray[np.int64], n_use: NDArray[np.int64]) -> F64:
+        """Per array: RMS of the (capped) normalised residuals ``r`` on its near sensors
+        (``n_use (42,)``: usable axes per sensor)."""
         res2 = np.bincount(sens, np.minimum(r * r, _CAP * _CAP), 42)
-        near = (p @ self.sites.T) > self._cos_near
-        out: F64 = np.sqrt((near @ res2) / np.maximum(near @ use.sum(axis=1), 1))
+        near = (p @ self._sites_t) > self._cos_near
+        out: F64 = np.sqrt((near @ res2) / np.maximum(near @ n_use, 1))
         return out
 
     def _chord(self, meas: F64, use: B64, prev: Fit, mods: Sequence[ResponseModel]) -> Fit | None:
         """One Gauss–Newton step from the previous frame's fit with its Jacobian (a chord step:
         one table lookup, no derivatives); None when that Jacobian cannot serve (other axes)."""
-        rows = np.flatnonzero(use.T.ravel())
-        if prev.jac is None or prev.jac_rows is None or not np.array_equal(rows, prev.jac_rows):
-            return None
         s = self.settings
         k = len(prev.p_n)
+        rows, sens, noise_r, _, _, n_use = self._plan(use, k)
+        if prev.jac is None or prev.jac_rows is None:
+            return None
+        if rows is not prev.jac_rows and not np.array_equal(rows, prev.jac_rows):
+            return None
         R = _rot(prev)
         pred = self._sensor_field(R, prev.gap, mods).ravel() + prev.background @ self._du
-        sens = rows % 42
         pp = pred * pred
         mag2 = pp[:42] + pp[42:84] + pp[84:]
-        sig = np.sqrt(self._noise_t.take(rows) + s.rel_error**2 * mag2.take(sens))
+        sig = np.sqrt(noise_r + s.rel_error**2 * mag2.take(sens))
         r = (pred.take(rows) - meas.T.ravel().take(rows)) / sig
         a = np.abs(r)
         w = s.huber / np.maximum(a, s.huber)
@@ -534,7 +519,7 @@ class Refiner:
             _heading(p, R[:, :, 0]),
             gap,
             prev.background + delta[4 * k :],
-            self._rms_near(p, r_new, sens, use),
+            self._rms_near(p, r_new, sens, n_use),
             cost,
             0,
         )
@@ -542,15 +527,27 @@ class Refiner:
         fit.R = R
         return fit
 
-    def accept(self, fit: Fit, p_net: F64) -> B64:
-        """Per array: does the fit hold (residual, move, gap range; module docstring)?"""
+    def accept(
+        self,
+        fit: Fit,
+        p_net: F64,
+        max_move_deg: float | None = None,
+        max_rms: float | None = None,
+    ) -> B64:
+        """Per array: does the fit hold (residual, move, gap range; module docstring)?
+        ``max_move_deg`` / ``max_rms`` override the settings' limits (the refit's: :mod:`.refit`).
+        """
         s = self.settings
+        rms_lim = s.max_rms if max_rms is None else max_rms
         cos_move = np.sum(fit.p_n * p_net, axis=1)  # moved ≤ max_move_deg ⟺ cos ≥ cos(max)
+        cos_lim = self._cos_move
+        if max_move_deg is not None:
+            cos_lim = math.cos(math.radians(max_move_deg)) if max_move_deg < 180.0 else -math.inf
         gmax = self.model.gap_max
         ok: B64 = (
             np.isfinite(fit.rms_near)
-            & (fit.rms_near <= s.max_rms)
-            & (cos_move >= self._cos_move)
+            & (fit.rms_near <= rms_lim)
+            & (cos_move >= cos_lim)
             & (fit.gap < gmax - 1e-4)
         )
         return ok
@@ -597,6 +594,8 @@ class Refiner:
         if fit is None:
             fit = self.fit(r, alive, det.p_n, mods)
         fit.ok = self.accept(fit, det.p_n)
+        if not fit.ok.all() and s.refit_iter > 0:  # rejected arrays: one robust refit (.refit)
+            fit = refit(self, r, alive, fit, det.p_n, mods) or fit
         self.last = fit
         self._prev = _subset(fit, fit.ok) if fit.ok.any() else None
         self._prev_models = [id(m) for m, ok in zip(mods, fit.ok.tolist(), strict=True) if ok]

@@ -3,11 +3,13 @@
 All fits use the agent's own fitting code (:class:`freesn_agent.localizer.refine.Refiner`) on
 response models from the simulator's tables (:mod:`.response_file`):
 
-* **table-LM** (:func:`table_lm`): no network, no truth.  Arrays are counted and started from the
-  strongest sensors — greedy peaks of ``|b|`` above :data:`PEAK_T` at least :data:`PEAK_SEP_DEG`
-  apart (both chosen on the selection set of :mod:`.response_file`, see :func:`select_peaks`) —,
-  then Levenberg–Marquardt on all arrays jointly from four heading starts (0°, 90°, 180°, 270°;
-  gap 1 mm), keeping the start with the lowest robust cost;
+* **table-LM** (:func:`table_lm`): no network, no truth.  Arrays are counted by the fit itself
+  (:mod:`.order_select`): forward selection on the residual field — the strongest residual
+  sensor proposes an array, fitted alone to the residual by Levenberg–Marquardt from four heading
+  starts (0°, 90°, 180°, 270°; gap 1 mm), kept when it lowers the robust χ² on its near sensors
+  (without the single best one) by the gain chosen on the selection set, then every array
+  jointly; the old peak rule (:func:`table_lm_peaks`: greedy peaks of ``|b|`` above
+  :data:`PEAK_T`, :data:`PEAK_SEP_DEG` apart, one joint fit) is kept for comparison;
 * **hybrid**: the network's detections refined by :meth:`Refiner.refine` (fallback per
   detection);
 * **oracle** (:func:`oracle`): LM started at the *true* pose with the true strut's table: the floor
@@ -49,12 +51,14 @@ from freesn_sim.sensors import DEFAULT_PARAMS, mlx_lsb
 from freesn_sim.variation import StrutVariation
 
 from .datafile import LocalizerData
+from .order_select import CHOICE, CHOICE_RECORD, OrderSettings, TableLM
 from .response_file import nominal_model, strut_model
 
 F64 = NDArray[np.float64]
 
-#: table-LM peak rule, chosen on the selection set (:func:`select_peaks` over 0.5–5 mT and
-#: 35–50°, 300 frames of 1, 2 and 5 arrays of struts 200–202: F1 0.974 at 3 mT / 40°)
+#: the former table-LM's peak rule (:func:`table_lm_peaks`), chosen on the selection set
+#: (:func:`select_peaks` over 0.5–5 mT and 35–50°, 300 frames of 1, 2 and 5 arrays of struts
+#: 200–202: F1 0.974 at 3 mT / 40°)
 PEAK_T = 3.0e-3
 PEAK_SEP_DEG = 40.0
 LM_STARTS_DEG = (0.0, 90.0, 180.0, 270.0)
@@ -131,11 +135,30 @@ def table_lm(
     readings: F64,
     alive: NDArray[np.bool_],
     models_for: Any,
+    settings: OrderSettings | None = None,
+) -> F64:
+    """Table-LM estimates ``(k, 3)`` (module docstring: model-order selection by the fit,
+    :class:`.order_select.TableLM`); ``models_for(p (k, 3))`` gives each array's response
+    model."""
+    return TableLM(ref, settings).run(readings, alive, models_for).p_n
+
+
+def table_lm_settings() -> dict[str, Any]:
+    """What ``freesn eval localizer`` records of the table-LM: the order selection's settings
+    and how they were chosen (:data:`.order_select.CHOICE`, :data:`.order_select.CHOICE_RECORD`)."""
+    return {"order_selection": CHOICE.to_dict(), "chosen": CHOICE_RECORD}
+
+
+def table_lm_peaks(
+    ref: Refiner,
+    readings: F64,
+    alive: NDArray[np.bool_],
+    models_for: Any,
     thr: float = PEAK_T,
     sep_deg: float = PEAK_SEP_DEG,
 ) -> F64:
-    """Table-LM estimates ``(k, 3)`` (module docstring); ``models_for(p0)`` gives each start's
-    response model."""
+    """The former table-LM (module docstring): arrays counted by the peak rule, started there
+    with the table identified at the peak; ``models_for(p0)`` gives each start's model."""
     p0 = peaks(readings, alive, thr, sep_deg)
     if len(p0) == 0:
         return p0

@@ -19,7 +19,8 @@ condition's F1 lower by more than :data:`F1_TOL`.
 arrays at 12 depends on the network's) for both models on the same frames — ``freesn eval
 localizer``'s cases and robustness suite, self-calibrated rows included, without table-LM,
 oracle and CRLB (:func:`compare_hybrid`) — and checks the issue's targets on both
-(:mod:`.targets`).
+(:mod:`.targets`).  Those targets decide what ships (``LOCALIZER_TRAINING.md``, "Shipping
+rule"); :func:`decide` stays as the network-only report.
 """
 
 from __future__ import annotations

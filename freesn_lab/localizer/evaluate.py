@@ -21,8 +21,9 @@ Per case and estimator (:mod:`.baselines` defines them): RMS and p95 of the cent
 * ``hybrid_no_search`` — the same without the residual search;
 * ``hybrid_nominal`` — network + refinement + residual search on the shipped nominal response
   model (``models/response.npz``: what an agent runs before its struts are calibrated);
-* ``table_lm`` — no network, no truth: peaks of the strongest sensors, LM on the calibrated
-  tables from four heading starts (first ``--baseline-frames`` frames);
+* ``table_lm`` — no network, no truth: arrays counted by the fit (:mod:`.order_select`: the
+  strongest residual sensor proposes, a robust-χ² gain accepts), LM on the calibrated tables
+  from four heading starts (first ``--baseline-frames`` frames);
 * ``oracle`` — LM from the true pose on the true table (same frames as table-LM);
 * ``crlb_deg`` — the bound with white noise only, with the sensor nuisances (gain, misalignment,
   offset), and with the strut variation on top (first ``--crlb-frames`` frames).
@@ -329,11 +330,7 @@ def evaluate(
             "seed": seed,
             "refine": ev.hybrid.settings.to_dict(),
             "search": ev.search.settings.to_dict(),
-            "table_lm": {
-                "peak_T": bl.PEAK_T,
-                "peak_sep_deg": bl.PEAK_SEP_DEG,
-                "heading_starts_deg": list(bl.LM_STARTS_DEG),
-            },
+            "table_lm": bl.table_lm_settings(),
         },
         "cases": [],
         "robustness": [],

@@ -3,7 +3,9 @@
     freesn train localizer --samples 60000 --epochs 20 --seed 0 --out models/localizer.onnx
     freesn train localizer --data recorded.npz --epochs 300 --out my_localizer.onnx
 
-Defaults reproduce the shipped ``models/localizer.onnx`` (its metadata records the command).
+Defaults reproduce the first shipped model (``onnx_sha256`` c446c2c8…, 60k × 20 epochs); the
+model shipped since the second retrain (issue 14) adds domain randomisation and dense frames —
+its metadata (``models/localizer.json``) records the command, and ``LOCALIZER_TRAINING.md`` why.
 Simulated training data come from the training struts ``TRAIN_STRUTS`` of variation population
 ``TRAIN_VARIATION_SEED``.  **Deviation from the paper** (Sec. III-B trains on single-array data
 only): the shipped model is trained with half of the samples holding 2, 3 or 5 arrays
@@ -11,7 +13,7 @@ only): the shipped model is trained with half of the samples holding 2, 3 or 5 a
 arrays (other arrays' fields reach into the GCN's receptive field): on the same evaluation
 frames the single-array model (``--multi-share 0``, 30k × 12 epochs) scored 0.79° / F1 1.0 for
 one array but 2.7° / F1 0.95 for two, 6.0° / F1 0.63 for five and F1 0.01 for twelve; the mixed
-model at 30k × 12 0.84° / 1.0, 1.0° / 0.999, 1.27° / 0.989 and 1.94° / 0.959, and the shipped
+model at 30k × 12 0.84° / 1.0, 1.0° / 0.999, 1.27° / 0.989 and 1.94° / 0.959, and the first shipped
 mixed model (the defaults, 60k × 20 epochs) 0.55° / 1.0, 0.66° / 1.0, 0.87° / 0.996 and
 1.57° / 0.984 (300 frames per case, no dead sensors).  The evaluation
 (``freesn eval localizer``) uses other strut ids and another population.  torch is imported only

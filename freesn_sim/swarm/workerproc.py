@@ -56,6 +56,15 @@ class WorkerSpec:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
+#: how long a command row may wait for others before its message goes (s); well inside a world
+#: step (20 ms) and the read schedule's slack (a read notice is needed one read period later)
+FLUSH_DELAY_S = 0.004
+#: an actuator target equal to the last one sent is sent again only after this long (s): the
+#: world holds its targets, so repeating one every 50 ms changes nothing; the refresh covers a
+#: world that replaced the module's record meanwhile
+RESEND_S = 0.5
+
+
 class RemoteWorld:
     """The worker's end of the world port: the latest snapshot and the outgoing commands."""
 
@@ -66,6 +75,7 @@ class RemoteWorld:
         self.snapshots = 0  # snapshots received
         self.control: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
         self._rows: list[tuple[float, float, float, float, float]] = []
+        self.messages = 0  # command messages sent
         self._flush_armed = False
 
     def on_readable(self) -> None:
@@ -87,17 +97,20 @@ class RemoteWorld:
                 self.control.put_nowait(pickle.loads(body))
 
     def command(self, op: float, module: int, side: int, a: float, b: float = 0.0) -> None:
-        """Queue one command row; all rows queued in this loop iteration go in one message."""
+        """Queue one command row; the rows queued within :data:`FLUSH_DELAY_S` go in one
+        message (before: the rows of one event-loop iteration, so about one message per agent
+        loop iteration, the agents' loops running at their own phases)."""
         self._rows.append((op, float(module), float(side), float(a), float(b)))
         if not self._flush_armed:
             self._flush_armed = True
-            asyncio.get_running_loop().call_soon(self.flush)
+            asyncio.get_running_loop().call_later(FLUSH_DELAY_S, self.flush)
 
     def flush(self) -> None:
         self._flush_armed = False
         if self._rows:
             rows, self._rows = self._rows, []
             self.conn.send_bytes(b"C" + np.asarray(rows, dtype=np.float64).tobytes())
+            self.messages += 1
 
     def send_control(self, msg: dict[str, Any]) -> None:
         self.flush()
@@ -139,11 +152,25 @@ class RemoteNodePort:
 class RemoteStrutPort:
     """One strut's simulated hardware in a worker: IMU, wheel encoders, motors and lifters."""
 
-    __slots__ = ("_at", "_chips", "_id", "_world")
+    __slots__ = ("_at", "_chips", "_id", "_sent", "_world", "commands_skipped")
 
     def __init__(self, world: RemoteWorld, strut_id: int, chips: StrutChips) -> None:
         self._world, self._id, self._chips = world, strut_id, chips
         self._at = world.layout.strut_at[strut_id]
+        #: (op, side) -> (values, world time) of the last command sent
+        self._sent: dict[tuple[float, int], tuple[tuple[float, float], float]] = {}
+        self.commands_skipped = 0
+
+    def _command(self, op: float, side: Side, a: float, b: float = 0.0) -> None:
+        """Send an actuator target unless it repeats the last one sent less than
+        :data:`RESEND_S` of world time ago."""
+        key, vals, t = (op, int(side)), (float(a), float(b)), self._world.time
+        last = self._sent.get(key)
+        if last is not None and last[0] == vals and 0.0 <= t - last[1] < RESEND_S:
+            self.commands_skipped += 1
+            return
+        self._sent[key] = (vals, t)
+        self._world.command(op, self._id, int(side), vals[0], vals[1])
 
     @property
     def module_id(self) -> int:
@@ -158,10 +185,10 @@ class RemoteStrutPort:
         return self._chips.encoders(self._world.snap[o + 6 : o + 10].reshape(2, 2))
 
     def set_wheels(self, side: Side, left: float, right: float) -> None:
-        self._world.command(OP_WHEELS, self._id, int(side), left, right)
+        self._command(OP_WHEELS, side, left, right)
 
     def set_magnet_target(self, side: Side, height: float) -> None:
-        self._world.command(OP_MAGNET, self._id, int(side), height)
+        self._command(OP_MAGNET, side, height)
 
     def magnet_height(self, side: Side) -> float:
         return float(self._world.snap[self._at + 10 + int(side)])
@@ -179,8 +206,9 @@ async def _lag_probe(period: float, out: list[float]) -> None:
         out.append(loop.time() - t - period)
 
 
-async def serve(conn: Any) -> None:
-    """The worker's main coroutine: spec, agents, address book, run until told to stop."""
+async def serve(conn: Any) -> int:
+    """The worker's main coroutine: spec, agents, address book, run until told to stop;
+    returns the worker's index."""
     from freesn_agent.hal import HalContext
     from freesn_agent.localizer.model import Localizer
     from freesn_agent.runtime import AgentRuntime
@@ -236,6 +264,7 @@ async def serve(conn: Any) -> None:
     probe.cancel()
     stats = [rt.stats() for rt in agents.values()]
     mag_reads = sum(p.reads for p in ports.values() if isinstance(p, RemoteNodePort))
+    skipped = sum(p.commands_skipped for p in ports.values() if isinstance(p, RemoteStrutPort))
     for rt in agents.values():
         await rt.close()
     world.send_control(
@@ -247,20 +276,38 @@ async def serve(conn: Any) -> None:
             "run_wall_s": wall,
             "snapshots": world.snapshots,
             "mag_reads": mag_reads,
+            "commands_skipped": skipped,
+            "command_messages": world.messages,
             "nodes": len(spec.layout.node_ids),
             "lags": lags,
             "reason": reason,
         }
     )
+    return spec.index
+
+
+#: environment variable: a directory; each worker runs under cProfile and writes
+#: ``worker-<index>.prof`` there (``python -m pstats`` / snakeviz read it)
+PROFILE_ENV = "FREESN_WORKER_PROFILE"
 
 
 def worker_main(fd: int) -> None:
-    """Process entry point: serve on the pipe (a socket) at file descriptor ``fd``."""
+    """Process entry point: serve on the pipe (a socket) at file descriptor ``fd`` (under
+    cProfile when :data:`PROFILE_ENV` names a directory)."""
     from multiprocessing.connection import Connection
 
     conn = Connection(fd)
+    out = os.environ.get(PROFILE_ENV)
     try:
-        asyncio.run(serve(conn))
+        if not out:
+            asyncio.run(serve(conn))
+            return
+        import cProfile
+
+        prof = cProfile.Profile()
+        index = prof.runcall(asyncio.run, serve(conn))
+        os.makedirs(out, exist_ok=True)
+        prof.dump_stats(os.path.join(out, f"worker-{index}.prof"))
     finally:
         conn.close()
 

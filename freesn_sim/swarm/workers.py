@@ -21,6 +21,10 @@ in this one, every boundary a real one.
   rather than assumed.
 
 Modules go to workers round-robin, nodes first (a node's localizer costs several struts).
+
+Profiling: with ``FREESN_WORKER_PROFILE=DIR`` in the environment every worker runs under cProfile
+and writes ``DIR/worker-<index>.prof`` when it stops (:data:`.workerproc.PROFILE_ENV`); the parent
+profiles as any command does (``python -m cProfile -o parent.prof -m freesn_agent.cli swarm ...``).
 """
 
 from __future__ import annotations
@@ -318,6 +322,9 @@ class WorkerSwarm(Swarm):
                     "run_cpu_s": round(float(r.get("run_cpu_s", float("nan"))), 3),
                     "snapshots": r.get("snapshots"),
                     "snapshots_skipped": self.pipes[i].skipped if i < len(self.pipes) else None,
+                    # command messages sent to the world; repeated actuator targets not sent
+                    "command_messages": r.get("command_messages"),
+                    "commands_skipped": r.get("commands_skipped"),
                     "loop_lag_ms_p50": _pct(r.get("lags", []), 50),
                     "loop_lag_ms_p99": _pct(r.get("lags", []), 99),
                     "loop_lag_ms_max": _pct(r.get("lags", []), 100),
