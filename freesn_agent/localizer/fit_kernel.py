@@ -247,18 +247,23 @@ def expm_rows(w: F64) -> F64:
     calls of the vectorised form cost more than the arithmetic."""
     out = np.empty((len(w), 3, 3))
     for i, (x, y, z) in enumerate(w.tolist()):
-        th = math.sqrt(x * x + y * y + z * z)
-        if th < 1e-8:
-            a, b = 1.0, 0.5
-        else:
-            a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
-        xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-        out[i] = (
-            (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y),
-            (b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x),
-            (b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)),
-        )
+        out[i] = _expm3(x, y, z)
     return out
+
+
+def _expm3(x: float, y: float, z: float) -> tuple[tuple[float, float, float], ...]:
+    """The rotation matrix (3 rows) of one rotation vector (rad), Rodrigues in plain Python."""
+    th = math.sqrt(x * x + y * y + z * z)
+    if th < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    return (
+        (1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y),
+        (b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x),
+        (b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)),
+    )
 
 
 def vehicle_rows(p: F64, heading: F64) -> F64:
@@ -324,16 +329,7 @@ def frame_rows(p: F64) -> F64:
 def rotate_step(R: F64, w: tuple[float, float, float]) -> F64:
     """``R Exp(w)`` for one rotation ``R (1, 3, 3)`` and a rotation vector ``w`` (rad):
     :func:`expm_rows` and the product in plain Python (the LM's step for one array)."""
-    x, y, z = w
-    th = math.sqrt(x * x + y * y + z * z)
-    if th < 1e-8:
-        a, b = 1.0, 0.5
-    else:
-        a, b = math.sin(th) / th, (1.0 - math.cos(th)) / (th * th)
-    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
-    e00, e01, e02 = 1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y
-    e10, e11, e12 = b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x
-    e20, e21, e22 = b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)
+    (e00, e01, e02), (e10, e11, e12), (e20, e21, e22) = _expm3(*w)
     rows = []
     for r0, r1, r2 in R[0].tolist():
         rows.append(

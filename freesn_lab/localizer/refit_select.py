@@ -44,7 +44,7 @@ from freesn_agent.localizer.response_model import ResponseModel
 
 from . import baselines as bl
 from .conditions import Condition, case
-from .response_file import SELECT_NODES, SELECT_STRUTS, SELECT_VARIATION_SEED
+from .response_file import SELECT_NODES, SELECT_STRUTS, SELECT_VARIATION_SEED, record_selection
 from .train import matched_errors
 
 SEED = 5200
@@ -232,15 +232,10 @@ def main(argv: list[str] | None = None) -> int:
     chosen = {k: sel[k] for k in keys}
     out: dict[str, Any] = {"refine": chosen, "selection": sel["selection"]}
     if not a.dry_run:
-        nominal.meta["refine"] = {**nominal.meta.get("refine", {}), **chosen}
-        nominal.meta["refit_selection"] = {
-            **sel["selection"],
-            "command": "python -m freesn_lab.localizer.refit_select "
-            f"--model {a.model} --response {a.response}",
-        }
-        nominal.save(a.response)
-        out["out"] = a.response
-        out["bytes"] = Path(a.response).stat().st_size
+        cmd = (
+            f"python -m freesn_lab.localizer.refit_select --model {a.model} --response {a.response}"
+        )
+        out |= record_selection(nominal, a.response, "refine", chosen, sel["selection"], cmd)
     print(json.dumps(out, indent=2))
     return 0
 

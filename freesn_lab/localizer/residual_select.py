@@ -25,7 +25,6 @@ import argparse
 import json
 import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,7 +36,7 @@ from freesn_agent.localizer.response_model import ResponseModel
 
 from . import baselines as bl
 from .conditions import NOMINAL, Condition, case
-from .response_file import SELECT_NODES, SELECT_STRUTS, SELECT_VARIATION_SEED
+from .response_file import SELECT_NODES, SELECT_STRUTS, SELECT_VARIATION_SEED, record_selection
 from .train import matched_errors
 
 SEED = 5100
@@ -170,15 +169,12 @@ def main(argv: list[str] | None = None) -> int:
     out = {"search": settings, "selection": sel["selection"]}
     if not a.dry_run:
         model = ResponseModel.load(a.response)
-        model.meta["search"] = settings
-        model.meta["search_selection"] = {
-            **sel["selection"],
-            "command": "python -m freesn_lab.localizer.residual_select "
-            f"--response {a.response} --samples {a.samples}",
-        }
-        model.save(a.response)
-        out["out"] = a.response
-        out["bytes"] = Path(a.response).stat().st_size
+        model.meta["search"] = {}  # replaced whole, as before
+        cmd = (
+            "python -m freesn_lab.localizer.residual_select "
+            f"--response {a.response} --samples {a.samples}"
+        )
+        out |= record_selection(model, a.response, "search", settings, sel["selection"], cmd)
     print(json.dumps(out, indent=2))
     return 0
 

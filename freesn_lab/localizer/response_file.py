@@ -97,6 +97,25 @@ def strut_model(
     return from_table(t, fold=False, gap_max=GAP_MAX, strut=[strut_id, variation_seed, int(side)])
 
 
+def record_selection(
+    model: ResponseModel,
+    path: str | Path,
+    key: str,
+    settings: dict[str, Any],
+    selection: dict[str, Any],
+    command: str,
+) -> dict[str, Any]:
+    """Write a selection script's choice into the response file ``path``: ``meta[key]`` updated
+    with ``settings``, ``meta[key + "_selection"]`` = ``selection`` plus the ``command`` that
+    made it (``refit_select``'s key is ``refine``, kept as ``refit_selection`` for old files);
+    returns ``{"out", "bytes"}`` for the script's JSON."""
+    model.meta[key] = {**model.meta.get(key, {}), **settings}
+    sel_key = "refit_selection" if key == "refine" else f"{key}_selection"
+    model.meta[sel_key] = {**selection, "command": command}
+    model.save(path)
+    return {"out": str(path), "bytes": Path(path).stat().st_size}
+
+
 def select_settings(model: ResponseModel, frames: int = 300, log: Any = None) -> dict[str, Any]:
     """``max_rms`` and ``max_move_deg`` from the selection set (module docstring); returns the
     record for ``meta``."""
