@@ -3,7 +3,7 @@ issue 13 checked: the shipped ``rolling`` behaviour, started by an operator's si
 driven from the modules' own estimates (the same run as ``freesn swarm --world physics
 --scenario fig18 --behaviour rolling --calibrate-imu --json``).
 
-Not part of ``make test``: the run is ≈ 620 s simulated in ≈ 340–350 s CPU (2026-12-15), over
+Not part of ``make test``: the run is ≈ 620 s simulated in ≈ 300–350 s CPU (2026-12-15), over
 the 300 s a suite test may take and a third of CI's 15-minute budget by itself.  It is marked
 ``demo`` (``pyproject.toml`` deselects that marker by default) and runs with ``make test-demos``
 or ``pytest -m demo tests/test_behave_fig18_rolls_swarm.py`` (no timeout).  The suite runs the
@@ -67,3 +67,6 @@ def test_fig18_rolls_four_times_through_the_swarm(seed: int) -> None:
     # fused poses while it rolled: every sample scored against the truth at its time
     assert pd["samples"] >= 900
     assert pd["position_max_mm"] < 20.0, pd
+    # issue 13's target: fused position RMS during the behaviour within 2x the start's (seed 0:
+    # 1.27 / 0.90 mm = 1.42x, 2026-12-15; seed 2's start, 0.17 mm, makes its ratio 3.5x)
+    assert pd["position_rms_over_start"] <= 2.0, pd
