@@ -15,8 +15,9 @@ byte-identical datasets with or without a cache.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict
 from typing import Any
 
@@ -86,6 +87,19 @@ def draw_positions(
                 f"n_arrays: cannot place {n} arrays {math.degrees(min_sep):.0f}° apart"
             )
     return out
+
+
+@contextlib.contextmanager
+def positions_drawn_by(draw: Callable[..., F64]) -> Iterator[None]:
+    """Within the block, :func:`draw_positions` is ``draw`` (same signature) — for the lab's
+    controlled placements (the evaluation's icosahedra, the close-pair study); restored after."""
+    global draw_positions
+    orig = draw_positions
+    draw_positions = draw
+    try:
+        yield
+    finally:
+        draw_positions = orig
 
 
 def icosahedral_positions(

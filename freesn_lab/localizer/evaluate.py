@@ -135,7 +135,6 @@ def _icosahedral_positions() -> Iterator[None]:
 
     from . import dataset as ds
 
-    orig = ds.draw_positions
     ico = grid().sites[:12]
 
     def draw(rng: np.random.Generator, counts: Any, min_sep: float, max_arrays: int) -> F64:
@@ -152,11 +151,8 @@ def _icosahedral_positions() -> Iterator[None]:
             out[i, :n] = v / np.linalg.norm(v, axis=1, keepdims=True)
         return out
 
-    ds.draw_positions = draw
-    try:
+    with ds.positions_drawn_by(draw):
         yield
-    finally:
-        ds.draw_positions = orig
 
 
 def case_data(

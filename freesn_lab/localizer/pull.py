@@ -90,7 +90,6 @@ def placed_positions(sep_deg: tuple[float, float], n_arrays: int) -> Iterator[No
     direction at least ``sep_deg[0]`` from array 1 (rejection).  Only
     ``freesn_lab.localizer.dataset.draw_positions`` is replaced, restored after.
     """
-    orig = ds.draw_positions
     lo, hi = (math.radians(x) for x in sep_deg)
 
     def draw(rng: np.random.Generator, counts: Any, min_sep: float, max_arrays: int) -> F64:
@@ -109,11 +108,8 @@ def placed_positions(sep_deg: tuple[float, float], n_arrays: int) -> Iterator[No
             out[i, : len(pts)] = np.array(pts)
         return out
 
-    ds.draw_positions = draw
-    try:
+    with ds.positions_drawn_by(draw):
         yield
-    finally:
-        ds.draw_positions = orig
 
 
 #: field models of the frames: the data sets' superposition of single-array tables, or the
