@@ -79,6 +79,13 @@ class StrutHealth(ModuleHealth):
     """The strut agent's health (no extra fields yet)."""
 
 
+def _tilt_fits(tilt: float, z_est_z: float, side: Side, tolerance: float) -> bool:
+    """Fig. 6's test on the observable part: the strut's tilt ``tilt`` (rad) against the track's
+    ``z_est_h`` z component seen from ``side`` (lower: z_S = z_est_h, upper: z_S = −z_est_h)."""
+    want = math.acos(max(-1.0, min(1.0, z_est_z * side.z_sign)))
+    return abs(tilt - want) <= tolerance
+
+
 class StrutCore:
     def __init__(
         self,
@@ -271,11 +278,7 @@ class StrutCore:
         if not self.can_capture(side):
             return False
         t = self.tilt()
-        if t is None:
-            return False
-        zz = req.z_est_h[2] * side.z_sign
-        want = math.acos(max(-1.0, min(1.0, zz)))
-        return abs(t - want) <= req.tolerance_rad
+        return t is not None and _tilt_fits(t, req.z_est_h[2], side, req.tolerance_rad)
 
     def _on_identify_request(self, now: float, msg: pm.IdentifyRequest) -> None:
         """Answer every track of ``msg`` (the head and, aggregated (protocol 1.1), each of
@@ -299,9 +302,8 @@ class StrutCore:
         tracks = [(msg.request_id, msg.node, msg.z_est_h)]
         tracks += [(i.request_id, i.node, i.z_est_h) for i in msg.more]
         for request_id, node, z_est_h in tracks:
-            for side in sides:  # as fits(): the side's axis tilt against the track's
-                want = math.acos(max(-1.0, min(1.0, z_est_h[2] * side.z_sign)))
-                if abs(t - want) <= tol:
+            for side in sides:  # as fits()
+                if _tilt_fits(t, z_est_h[2], side, tol):
                     self._start_encoding(now, side, request_id, node)
 
     def _start_encoding(

@@ -132,8 +132,6 @@ def with_pairs(localizer: Any, opts: LocalizerOptions) -> Any:
     """``localizer`` with the close-pair refit of ``pair_refit`` (:mod:`.pairs`): a copy sharing
     its engine when it is a :class:`~.model.Localizer` without refiner or pair stage (the one
     given is not changed: the simulated swarm shares one between nodes), else as it is."""
-    from dataclasses import replace as _replace
-
     from .model import Localizer
     from .pairs import PairRefit
 
@@ -143,7 +141,7 @@ def with_pairs(localizer: Any, opts: LocalizerOptions) -> Any:
         return localizer
     resp = _resolve(opts.response, opts.config_dir) if opts.response else None
     # warm starts (as refine's): the copy belongs to one node's frame stream
-    return _replace(localizer, pairs=PairRefit(response=resp, warm_deg=3.0))
+    return replace(localizer, pairs=PairRefit(response=resp, warm_deg=3.0))
 
 
 def load_localizer(cfg: Any, opts: LocalizerOptions) -> Any:
